@@ -3,9 +3,10 @@ from .checkpoint import (checkpoint_safe_globals, register_safe_checkpoint_loade
                          safe_torch_load)
 from .distributed import prepare_cpu_distributed
 from .hooks import IterationSeedHook, iteration_seed
+from .optim_wrapper import AutocastOptimWrapper
 
 register_safe_checkpoint_loader()
 
 __all__ = ['checkpoint_safe_globals', 'register_safe_checkpoint_loader',
            'safe_torch_load', 'IterationSeedHook', 'iteration_seed',
-           'prepare_cpu_distributed']
+           'prepare_cpu_distributed', 'AutocastOptimWrapper']

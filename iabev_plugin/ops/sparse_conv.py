@@ -382,6 +382,21 @@ class SparseSites:
         return tensor
 
 
+def _subm_forward(features: Tensor, weight: Tensor,
+                  rulebook: Rulebook) -> Tensor:
+    w = weight.flatten(2).permute(2, 1, 0)              # (K, C_in, C_out)
+    out = features.new_zeros((features.shape[0], weight.shape[0]))
+    for k in range(rulebook.num_offsets):
+        if k == rulebook.center:
+            out.addmm_(features, w[k])
+            continue
+        if rulebook.num_pairs(k) == 0:
+            continue
+        src, dst = rulebook.pairs(k)
+        out.index_add_(0, dst, features.index_select(0, src) @ w[k])
+    return out
+
+
 class _SubMConvFunction(torch.autograd.Function):
     """out = sum_k scatter(gather(features, in_k) @ W_k, out_k); the backward
     recomputes the gathers instead of saving K gathered copies."""
@@ -389,16 +404,9 @@ class _SubMConvFunction(torch.autograd.Function):
     @staticmethod
     def forward(ctx, features: Tensor, weight: Tensor,
                 rulebook: Rulebook) -> Tensor:
-        w = weight.flatten(2).permute(2, 1, 0)          # (K, C_in, C_out)
-        out = features.new_zeros((features.shape[0], weight.shape[0]))
-        for k in range(rulebook.num_offsets):
-            if k == rulebook.center:
-                out.addmm_(features, w[k])
-                continue
-            if rulebook.num_pairs(k) == 0:
-                continue
-            src, dst = rulebook.pairs(k)
-            out.index_add_(0, dst, features.index_select(0, src) @ w[k])
+        # the GEMMs run in the inputs' dtype even inside torch.autocast
+        with torch.autocast(features.device.type, enabled=False):
+            out = _subm_forward(features, weight, rulebook)
         ctx.save_for_backward(features, weight)
         ctx.rulebook = rulebook
         return out
@@ -406,6 +414,11 @@ class _SubMConvFunction(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx, grad_out: Tensor):
+        with torch.autocast(grad_out.device.type, enabled=False):
+            return _SubMConvFunction._backward(ctx, grad_out)
+
+    @staticmethod
+    def _backward(ctx, grad_out: Tensor):
         features, weight = ctx.saved_tensors
         rulebook: Rulebook = ctx.rulebook
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
@@ -464,6 +477,10 @@ def submanifold_conv3d(features: Tensor, sites: SparseSites, weight: Tensor,
                          f'{kernel_size}')
     dil = _triple(dilation, 'dilation')
     if backend == 'torch':
+        # one dtype for the GEMMs (under autocast the features arrive in
+        # bfloat16 while the weight stays float32): the wider of the two
+        dtype = torch.promote_types(features.dtype, weight.dtype)
+        features, weight = features.to(dtype), weight.to(dtype)
         out = _SubMConvFunction.apply(features, weight,
                                       sites.rulebook(kernel_size, dil))
     elif backend == 'dense':

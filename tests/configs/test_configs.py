@@ -249,3 +249,25 @@ def test_ablations_cover_the_paper_tables():
         ('shared', None, None), ('parallel', None, None),
         ('category', None, None), ('category', 0.5, 0.0),
         ('category', 0.5, 2.0)}
+
+
+CPU_ABLATIONS = {
+    'synthetic_cpu/iabev_r18_synthetic_cpu_spm_only.py':
+        ('Table 3 on the demo world, row 2: SPM only',
+         ('category', None, False, 0.5, 2.0)),
+    'synthetic_cpu/iabev_r18_synthetic_cpu_sbl_only.py':
+        ('Table 3 on the demo world, row 3: SBL only',
+         ('shared', 2, True, None, None)),
+}
+
+
+@pytest.mark.parametrize('name', sorted(CPU_ABLATIONS))
+def test_cpu_ablation_changes_only_its_switches(name):
+    phrase, expected = CPU_ABLATIONS[name]
+    assert phrase in (CONFIGS / ABLATIONS / name).read_text().splitlines()[0]
+    cfg = _load(ABLATIONS + name)
+    assert switches(cfg) == expected
+    changed = _differing(_flat_config(ABLATIONS + name),
+                         _flat_config('iabev/iabev_r18_2key_synthetic_cpu.py'))
+    outside = {k for k in changed if not k.startswith(SWITCH_KEYS)}
+    assert not outside, sorted(outside)

@@ -14,8 +14,10 @@ was warped with.
 """
 from __future__ import annotations
 
+import hashlib
 import os
-from typing import Dict, List, Optional, Sequence, Tuple
+from collections import OrderedDict
+from typing import Any, Callable, Dict, Hashable, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -219,6 +221,43 @@ def _concat(parts: List[Dict[str, np.ndarray]],
     return {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
 
 
+class LRUCache:
+    """A bounded least-recently-used cache of computed values (per process:
+    every dataloader worker has its own).  ``maxsize=0`` disables it."""
+
+    def __init__(self, maxsize: int) -> None:
+        if maxsize < 0:
+            raise ValueError(f'cache size must be >= 0, got {maxsize}')
+        self.maxsize = maxsize
+        self._data: 'OrderedDict[Hashable, Any]' = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, key: Hashable, compute: Callable[[], Any]) -> Any:
+        if self.maxsize == 0:
+            return compute()
+        if key in self._data:
+            self.hits += 1
+            self._data.move_to_end(key)
+            return self._data[key]
+        self.misses += 1
+        value = compute()
+        self._data[key] = value
+        if len(self._data) > self.maxsize:
+            self._data.popitem(last=False)
+        return value
+
+    def __len__(self) -> int:
+        return len(self._data)
+
+
+def boxes_fingerprint(boxes: np.ndarray) -> str:
+    """Digest of boxes rounded to 0.1 mm / 1e-4 rad (robust to the float
+    noise of undoing an augmentation), for cache keys."""
+    arr = np.round(np.asarray(boxes, np.float64), 4) + 0.0   # no -0.0
+    return hashlib.blake2b(arr.tobytes() + str(arr.shape).encode(),
+                           digest_size=16).hexdigest()
+
+
 @TRANSFORMS.register_module()
 class LoadInstances2D(BaseTransform):
     """2D instances of every camera of frames T and T-1.
@@ -249,6 +288,11 @@ class LoadInstances2D(BaseTransform):
         match_iou: IoU needed to give a segmentor instance a ``gt_index``.
         near: near-plane depth (m) used to clip boxes for the projection.
         min_pixels: instances with fewer visible augmented pixels are dropped.
+        cache_size: images whose augmentation-independent parts (the raw GT
+            silhouette map, the decoded segmentor masks) are kept in memory
+            per worker process, least recently used first out; 0 = off.  At
+            128x352 an image costs about 0.1 MB; the augmentation is still
+            applied every time.
     """
 
     def __init__(self,
@@ -259,7 +303,8 @@ class LoadInstances2D(BaseTransform):
                  score_thr: float = 0.3,
                  match_iou: float = 0.5,
                  near: float = 0.1,
-                 min_pixels: int = 1) -> None:
+                 min_pixels: int = 1,
+                 cache_size: int = 0) -> None:
         if source not in SOURCES:
             raise ValueError(f'source: expected one of {SOURCES}, got {source!r}')
         if source == 'segmentor' and not file:
@@ -274,6 +319,7 @@ class LoadInstances2D(BaseTransform):
         self.near = near
         self.min_pixels = min_pixels
         self._table = None   # segmentor file, read on first use in a worker
+        self._cache = LRUCache(cache_size)
 
     # ------------------------------------------------------------ segmentor
     def _segmentor_table(self) -> Dict:
@@ -282,15 +328,16 @@ class LoadInstances2D(BaseTransform):
             self._table = load_instances2d(self.file, self.classes)
         return self._table
 
-    def _segmentor_instances(self, rel_path: str, raw_hw: Tuple[int, int],
-                             img_aug: np.ndarray, out_hw: Tuple[int, int]):
-        """Labels (K,), scores (K,) and augmented masks (K, H', W') bool of
-        the segmentor instances of one image with ``score >= score_thr``."""
+    def _decoded_segmentor_masks(self, rel_path: str,
+                                 raw_hw: Tuple[int, int]) -> List[tuple]:
+        """``(label, score, crop (h, w) uint8, x, y)`` of every instance of one
+        image with ``score >= score_thr`` and a non-empty mask (the crop is
+        the mask within its box, in original pixels)."""
         from pycocotools import mask as mask_utils
-        records = [r for r in self._segmentor_table().get(rel_path, [])
-                   if r['score'] >= self.score_thr]
-        masks = np.zeros((len(records),) + tuple(out_hw), bool)
-        for k, r in enumerate(records):
+        out = []
+        for r in self._segmentor_table().get(rel_path, []):
+            if r['score'] < self.score_thr:
+                continue
             seg = r['segmentation']
             if tuple(seg['size']) != tuple(raw_hw):
                 raise ValueError(
@@ -302,14 +349,26 @@ class LoadInstances2D(BaseTransform):
             x, y, w, h = (int(v) for v in mask_utils.toBbox(rle))
             if w == 0 or h == 0:
                 continue
-            # only the mask's box is warped (into the window it can reach)
             crop = np.ascontiguousarray(mask_utils.decode(rle)[y:y + h,
                                                                x:x + w])
+            out.append((r['label'], r['score'], crop, x, y))
+        return out
+
+    def _segmentor_instances(self, rel_path: str, raw_hw: Tuple[int, int],
+                             img_aug: np.ndarray, out_hw: Tuple[int, int]):
+        """Labels (K,), scores (K,) and augmented masks (K, H', W') bool of
+        the segmentor instances of one image with ``score >= score_thr``."""
+        decoded = self._cache.get(
+            ('segmentor', rel_path, tuple(raw_hw)),
+            lambda: self._decoded_segmentor_masks(rel_path, raw_hw))
+        masks = np.zeros((len(decoded),) + tuple(out_hw), bool)
+        for k, (_, _, crop, x, y) in enumerate(decoded):
+            # only the mask's box is warped (into the window it can reach)
             offset = np.eye(4)
             offset[:2, 3] = (x, y)
             warp_mask_into(crop, img_aug @ offset, masks[k])
-        return (np.asarray([r['label'] for r in records], np.int64),
-                np.asarray([r['score'] for r in records], np.float32), masks)
+        return (np.asarray([d[0] for d in decoded], np.int64),
+                np.asarray([d[1] for d in decoded], np.float32), masks)
 
     # ------------------------------------------------------------ transform
     def _frame_gt(self, results: dict, f: int):
@@ -331,6 +390,27 @@ class LoadInstances2D(BaseTransform):
             to_cur = np.full(len(prev['gt_bboxes_3d']), -1, np.int64)
         return prev['gt_bboxes_3d'], prev['gt_labels_3d'], to_cur
 
+    def _raw_label_map(self, frame: dict, n: int,
+                       boxes: np.ndarray) -> np.ndarray:
+        """GT silhouettes of camera n in original pixels (cached by image,
+        calibration and boxes)."""
+        def render():
+            return render_box_label_map(
+                boxes, frame['lidar2cam'][n], frame['cam2img'][n],
+                tuple(frame['ori_shape'][n]), self.near)
+        if self._cache.maxsize == 0:
+            return render()
+        rel = frame.get('img_rel_paths')
+        # only the rendered geometry matters: centre, size, heading mod 2 pi
+        geom = np.asarray(boxes, np.float64)[:, :7].copy()
+        geom[:, 6] = np.mod(geom[:, 6], 2 * np.pi)
+        key = ('gt_label', rel[n] if rel is not None else None,
+               boxes_fingerprint(geom),
+               boxes_fingerprint(np.asarray(frame['lidar2cam'][n])),
+               boxes_fingerprint(np.asarray(frame['cam2img'][n])),
+               tuple(frame['ori_shape'][n]))
+        return self._cache.get(key, render)
+
     def transform(self, results: dict) -> dict:
         who = type(self).__name__
         for f, frame in iter_frames(results):
@@ -340,9 +420,7 @@ class LoadInstances2D(BaseTransform):
             boxes, labels, to_cur = self._frame_gt(results, f)
             parts = []
             for n in range(len(frame['img_aug'])):
-                raw_label = render_box_label_map(
-                    boxes, frame['lidar2cam'][n], frame['cam2img'][n],
-                    tuple(frame['ori_shape'][n]), self.near)
+                raw_label = self._raw_label_map(frame, n, boxes)
                 aug_label = warp_with_img_aug(raw_label, frame['img_aug'][n],
                                               hw, cv2.INTER_NEAREST)
                 count = np.bincount(aug_label.ravel(),

@@ -411,7 +411,22 @@ class SelfBoostingStereo(BaseModule):
             (P_r,), ``filtered`` (P_r,) bool (sigma < sigma_thr: done) and
             ``kept`` (= ~filtered: boosted in the next round), all detached.
             With ``rounds=0`` the logits are zero and the record empty.
+
+        Runs in float32 (or float64 inputs' dtype) even inside
+        ``torch.autocast``: the module is sparse and small, and its score
+        statistics (softmax over hypotheses, mu, sigma) decide which pixels
+        are done.
         """
+        dtype = torch.promote_types(feat_cur.dtype, torch.float32)
+        with torch.autocast(feat_cur.device.type, enabled=False):
+            return self._forward(feat_cur.to(dtype), feat_prev.to(dtype),
+                                 cam2img_cur, cam2img_prev, img_aug_cur,
+                                 img_aug_prev, cur2prev_cam, objects)
+
+    def _forward(self, feat_cur: Tensor, feat_prev: Tensor,
+                 cam2img_cur: Tensor, cam2img_prev: Tensor,
+                 img_aug_cur: Tensor, img_aug_prev: Tensor,
+                 cur2prev_cam: Tensor, objects: ObjectPixels) -> dict:
         stride_s = self._check_inputs(feat_cur, feat_prev, cam2img_cur,
                                       cam2img_prev, img_aug_cur, img_aug_prev,
                                       cur2prev_cam, objects)

@@ -34,6 +34,10 @@ class BEVDepth(BaseModel):
         depth_loss: loss on ``depth_logits`` of frame T against ``gt_depth``.
         num_frames: key frames used (1 or 2).
         prev_frame_no_grad: run the image branch of T-1 without gradient.
+        channels_last: feed the image and BEV encoders NHWC tensors
+            (``torch.channels_last``); oneDNN's CPU convolutions, bfloat16
+            ones above all, are faster in that layout.  Results are the same
+            up to float rounding.
     """
 
     def __init__(self,
@@ -46,6 +50,7 @@ class BEVDepth(BaseModel):
                  depth_loss: Optional[dict] = None,
                  num_frames: int = 2,
                  prev_frame_no_grad: bool = True,
+                 channels_last: bool = False,
                  data_preprocessor: Optional[dict] = None,
                  init_cfg: Optional[dict] = None) -> None:
         super().__init__(data_preprocessor=data_preprocessor or
@@ -61,12 +66,27 @@ class BEVDepth(BaseModel):
             raise ValueError(f'BEVDepth.num_frames: expected 1 or 2, got {num_frames}')
         self.num_frames = num_frames
         self.prev_frame_no_grad = prev_frame_no_grad
+        self.channels_last = channels_last
+        self._params_in_layout = False
+
+    def _layout(self, x: torch.Tensor) -> torch.Tensor:
+        """``x`` in the encoders' memory layout; on the first call also the
+        4D weights (after any init / checkpoint load, before the first
+        optimizer step; the Parameter objects stay the same)."""
+        if not self.channels_last:
+            return x
+        if not self._params_in_layout:
+            # nn.Module.to(memory_format=) would refuse 5D (sparse conv) weights
+            self._apply(lambda t: t.contiguous(memory_format=torch.channels_last)
+                        if t.dim() == 4 else t)
+            self._params_in_layout = True
+        return x.contiguous(memory_format=torch.channels_last)
 
     # ------------------------------------------------------------------ parts
     def encode_image(self, imgs: torch.Tensor) -> Dict[str, torch.Tensor]:
         """(B*N, 3, H, W) -> ``feat`` (B*N, C, H/16, W/16) and ``stereo_feat``
         (the neck's stride-4 feature when it returns one, else None)."""
-        out = self.img_neck(self.img_backbone(imgs))
+        out = self.img_neck(self.img_backbone(self._layout(imgs)))
         if isinstance(out, dict):
             return dict(feat=out['img_feat'], stereo_feat=out.get('stereo_feat'))
         feat = out[0] if isinstance(out, (list, tuple)) else out
@@ -141,7 +161,7 @@ class BEVDepth(BaseModel):
             bevs.append(bev)
             if frame == 0:
                 depth_out_t = out
-        bev_feats = self.bev_encoder(torch.cat(bevs, 1))
+        bev_feats = self.bev_encoder(self._layout(torch.cat(bevs, 1)))
         if isinstance(bev_feats, torch.Tensor):
             bev_feats = [bev_feats]
         return list(bev_feats), depth_out_t

@@ -210,3 +210,46 @@ def test_windowed_mask_warp_equals_full_warp():
         offset[:2, 3] = (x, y)
         warp_mask_into(mask[y:y + 30, x:x + 40], m @ offset, out)
         np.testing.assert_array_equal(out, full)
+
+
+@pytest.mark.parametrize('source', ['gt_projection', 'segmentor'])
+def test_cache_gives_the_uncached_result(make_results, tmp_path, source):
+    """The cache holds only augmentation-independent parts: repeated calls on
+    the same sample with new augmentations equal a cache-less transform."""
+    path, _ = _segmentor_file(tmp_path, prepared(make_results, seed=12))
+    kw = dict(source=source, file=path.name if source == 'segmentor' else None,
+              data_root=str(tmp_path))
+    plain, cached = LoadInstances2D(**kw), LoadInstances2D(**kw, cache_size=8)
+    for seed in (12, 21, 12, 33):      # same sample, new image / BEV aug
+        np.random.seed(seed)
+        r = LoadMultiViewImages()(make_results(seed=12))
+        r = ImageAug3D(final_dim=FINAL, resize_lim=(0.55, 0.75))(r)
+        r = BEVAug(rot_lim=(-20, 20), flip_dx_ratio=0.5)(r)
+        np.random.seed(seed)
+        r2 = LoadMultiViewImages()(make_results(seed=12))
+        r2 = ImageAug3D(final_dim=FINAL, resize_lim=(0.55, 0.75))(r2)
+        r2 = BEVAug(rot_lim=(-20, 20), flip_dx_ratio=0.5)(r2)
+        a, b = plain(r)['instances_2d'], cached(r2)['instances_2d']
+        assert a.keys() == b.keys()
+        for k in a:
+            np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+        assert len(a['labels']) >= 1
+    # 4 images (2 cameras x 2 frames) per call, each with its GT silhouettes
+    # (+ its decoded segmentor masks): all reused after the first call
+    per_call = 4 if source == 'gt_projection' else 8
+    assert cached._cache.misses == per_call
+    assert cached._cache.hits == 3 * per_call
+    assert len(cached._cache) == per_call
+
+
+def test_lru_cache_is_bounded():
+    from iabev_plugin.datasets.transforms.instances_2d import LRUCache
+    cache, calls = LRUCache(2), []
+    value = lambda k: cache.get(k, lambda: calls.append(k) or k * 10)  # noqa: E731
+    assert [value(k) for k in (1, 2, 1, 3, 2, 1)] == [10, 20, 10, 30, 20, 10]
+    assert calls == [1, 2, 3, 2, 1]          # 2 was evicted by 3, then 1 by 2
+    assert len(cache) == 2
+    off = LRUCache(0)
+    assert off.get('a', lambda: 1) == 1 and len(off) == 0
+    with pytest.raises(ValueError, match='cache size'):
+        LoadInstances2D(cache_size=-1)

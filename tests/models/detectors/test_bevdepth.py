@@ -238,3 +238,27 @@ def test_wrong_number_of_frames_is_a_clear_error(model, samples):
               mode='predict')
     with pytest.raises(ValueError, match='mode'):
         model(data['inputs'], data['data_samples'], mode='bogus')
+
+
+def test_channels_last_gives_the_same_outputs_and_gradients(model, samples):
+    """The NHWC layout is a speed option only: same head outputs and weight
+    gradients as NCHW (float32 rounding), and 4D weights end up NHWC."""
+    ref, nhwc = copy.deepcopy(model), copy.deepcopy(model)
+    nhwc.channels_last = True
+    results = []
+    for net in (ref, nhwc):
+        net.train()
+        net.zero_grad()
+        data = _preprocess(net, samples, True)
+        torch.manual_seed(0)                # the same dropout masks
+        losses = net(**data, mode='loss')
+        sum(losses.values()).backward()
+        results.append((losses, net))
+    (loss_a, a), (loss_b, b) = results
+    for k in loss_a:
+        torch.testing.assert_close(loss_b[k], loss_a[k], rtol=1e-4, atol=1e-4)
+    conv_a = a.img_backbone.conv1.weight
+    conv_b = b.img_backbone.conv1.weight
+    assert conv_b.is_contiguous(memory_format=torch.channels_last)
+    assert not conv_b.is_contiguous()
+    torch.testing.assert_close(conv_b.grad, conv_a.grad, rtol=1e-3, atol=1e-5)

@@ -477,3 +477,42 @@ def test_ablation_switches_run_on_the_tiny_model(tiny_cfg, samples, scope,
         assert torch.equal(depth_out['depth_logits'],
                            depth_out['mono_logits']) == (row.stereo.rounds == 0)
     sum(losses.values()).backward()
+
+
+def test_bfloat16_autocast_step_matches_float32(model, samples):
+    """Under bfloat16 autocast (the CPU demo's AutocastOptimWrapper) the
+    losses stay close to float32, the stereo module still runs in float32,
+    and every decoder / matcher gradient is finite."""
+    net = copy.deepcopy(model)
+    net.train()
+    for m in net.modules():     # dropout masks would differ between dtypes
+        if isinstance(m, torch.nn.Dropout):
+            m.p = 0.0
+    data = _preprocess(net, samples['segmentor'], True)
+    torch.manual_seed(0)
+    ref, _ = _loss_and_depth(net, data)
+    seen = []
+    hook = net.stereo.matcher.register_forward_hook(
+        lambda m, args, out: seen.append(out.dtype))
+    try:
+        torch.manual_seed(0)
+        with torch.autocast('cpu', dtype=torch.bfloat16):
+            losses, depth_out = _loss_and_depth(net, data)
+    finally:
+        hook.remove()
+    assert seen and set(seen) == {torch.float32}
+    for k, v in losses.items():
+        assert v.dtype == torch.float32 and torch.isfinite(v), k
+        # bfloat16 keeps 8 mantissa bits; the depth losses sit a few layers
+        # after the input, the box losses of a handful of GT cells behind
+        # ~30 untrained bf16 layers (measured: <= 1 % vs <= 16 %)
+        tol = 0.03 if 'depth' in k else 0.3
+        assert abs(v.item() - ref[k].item()) <= tol * abs(ref[k].item()), \
+            (k, v.item(), ref[k].item())
+    total, total_ref = sum(losses.values()).item(), sum(ref.values()).item()
+    assert abs(total - total_ref) <= 0.03 * total_ref, (total, total_ref)
+    sum(losses.values()).backward()
+    for name, grad in _grads(net.stereo.matcher).items():
+        assert grad is not None and torch.isfinite(grad).all(), name
+    for g, dec in enumerate(net.depth_net.decoders):
+        assert torch.isfinite(dec.conv.weight.grad).all(), g
