@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import os.path as osp
+from typing import Optional
 
 from mmengine.config import DictAction
 
@@ -23,6 +24,22 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
+def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
+    """``--amp``: mmengine's ``AmpOptimWrapper`` (float16 + loss scaling) on a
+    GPU, our ``AutocastOptimWrapper`` (bfloat16, no scaling) elsewhere, since
+    mmengine's refuses to run without an accelerator."""
+    import torch
+    cuda = torch.cuda.is_available() if cuda is None else cuda
+    wrapper = cfg.optim_wrapper
+    if cuda:
+        wrapper.type = 'AmpOptimWrapper'
+        for key in ('enabled', 'device_type'):   # AutocastOptimWrapper's own
+            wrapper.pop(key, None)
+    else:
+        wrapper.type = 'AutocastOptimWrapper'
+        wrapper.dtype = 'bfloat16'
+
+
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
     from ..engine.distributed import prepare_cpu_distributed
@@ -32,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     cfg.launcher = args.launcher
     prepare_cpu_distributed(cfg)  # torchrun on a CPU-only machine (gloo)
     if args.amp:
-        cfg.optim_wrapper.type = 'AmpOptimWrapper'
+        apply_amp(cfg)
     if args.resume == 'auto':
         cfg.resume, cfg.load_from = True, None
     elif args.resume is not None:

@@ -243,3 +243,20 @@ def test_resume_reproduces_the_uninterrupted_run(trained, tmp_path):
         for key in ('loss', 'loss_depth', 'lr'):
             assert resumed_rows[it][key] == pytest.approx(full_rows[it][key],
                                                           rel=1e-6), (it, key)
+
+
+def test_amp_flag_picks_the_wrapper_the_device_supports():
+    from mmengine.config import Config
+
+    from iabev_plugin.commands.train import apply_amp
+    base = dict(optim_wrapper=dict(type='AutocastOptimWrapper', dtype='bfloat16',
+                                   enabled=True, optimizer=dict(type='AdamW')))
+    cpu = Config(base)
+    apply_amp(cpu, cuda=False)
+    assert cpu.optim_wrapper.type == 'AutocastOptimWrapper'
+    assert cpu.optim_wrapper.dtype == 'bfloat16'
+    gpu = Config(base)
+    apply_amp(gpu, cuda=True)
+    assert gpu.optim_wrapper.type == 'AmpOptimWrapper'
+    assert 'enabled' not in gpu.optim_wrapper
+    assert gpu.optim_wrapper.optimizer.type == 'AdamW'
