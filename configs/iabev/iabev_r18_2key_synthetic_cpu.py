@@ -3,6 +3,22 @@
 _base_ = ['../bevdepth/bevdepth_r18_2key_synthetic_cpu.py']
 
 stereo_channels = 16
+# The baseline's pipelines plus the 2D instances.  The demo world is small:
+# keep every image's augmentation-independent instance parts (GT silhouettes,
+# decoded masks) in memory (~0.1 MB each).
+instances2d = dict(type='iabev.LoadInstances2D', source='segmentor',
+                   file='instances2d/segmentor.json',
+                   data_root=_base_.data_root,
+                   classes=_base_.class_names, score_thr=0.3,
+                   cache_size=2400)
+# LoadInstances2D goes right before packing.
+train_pipeline = (_base_.train_pipeline[:-1] + [instances2d]
+                  + _base_.train_pipeline[-1:])
+test_pipeline = (_base_.test_pipeline[:-1] + [instances2d]
+                 + _base_.test_pipeline[-1:])
+train_dataloader = dict(dataset=dict(pipeline=train_pipeline))
+val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
+test_dataloader = val_dataloader
 model = dict(
     type='IABEV',
     img_neck=dict(return_stereo_feat=True, stereo_in_index=0,

@@ -106,9 +106,34 @@ def _leaf(value):
     return value
 
 
-def _flat_config(rel: str) -> dict:
+def _flat_config(rel: str, drop_instances: bool = False) -> dict:
     cfg = _load(rel).to_dict()
+    if drop_instances:
+        cfg = _without_instances(cfg)
     return flatten(cfg)
+
+
+def _is_instances_step(node) -> bool:
+    return isinstance(node, dict) and \
+        str(node.get('type', '')).split('.')[-1] == 'LoadInstances2D'
+
+
+def _without_instances(node):
+    """The config tree without LoadInstances2D steps (BEVDepth's pipelines
+    may leave out the 2D instances that IA-BEV's add)."""
+    if isinstance(node, dict):
+        return {k: _without_instances(v) for k, v in node.items()
+                if not _is_instances_step(v)}
+    if isinstance(node, (list, tuple)):
+        return type(node)(_without_instances(v) for v in node
+                          if not _is_instances_step(v))
+    return node
+
+
+def _pipelines(cfg: Config) -> list:
+    loaders = [cfg.get(f'{split}_dataloader')
+               for split in ('train', 'val', 'test')]
+    return [loader.dataset.pipeline for loader in loaders if loader]
 
 
 def _differing(a: dict, b: dict) -> set:
@@ -193,7 +218,8 @@ def test_r50_models_build_with_the_expected_parameter_counts(scope):
 @pytest.mark.parametrize('iabev_rel,bevdepth_rel', IABEV_PAIRS)
 def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
         iabev_rel, bevdepth_rel):
-    ia, base = _flat_config(iabev_rel), _flat_config(bevdepth_rel)
+    ia = _flat_config(iabev_rel, drop_instances=True)
+    base = _flat_config(bevdepth_rel, drop_instances=True)
     changed = _differing(ia, base)
     assert changed, 'the configs are identical'
     outside = {k for k in changed
@@ -207,6 +233,12 @@ def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
         cfg_base.model.depth_net.to_dict()
     assert switches(cfg_ia) == MAIN_SWITCHES
     assert cfg_ia.model.depth_net.num_groups == 6
+    # every IA-BEV pipeline loads the 2D instances once, before packing
+    for pipeline in _pipelines(cfg_ia):
+        steps = [str(t['type']).split('.')[-1] for t in pipeline]
+        assert steps.count('LoadInstances2D') == 1, steps
+        assert steps.index('LoadInstances2D') < steps.index(
+            'PackTemporalInputs'), steps
     assert list(cfg_ia.model.stereo.num_hypotheses[:2]) == [12, 20]   # L0, L1
 
 

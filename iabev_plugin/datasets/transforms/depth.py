@@ -52,22 +52,39 @@ def zbuffer_depth(uvd: np.ndarray, cam_index: np.ndarray, payload: np.ndarray,
 
 def box_index_of_points(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:
     """:func:`~iabev_plugin.structures.points_in_boxes` of (P, 3) points,
-    evaluated only for the points within the xy bounding circle of some box
-    (found through points sorted by x), which gives the same result."""
+    tested only on the (point, box) pairs where the point lies within the
+    box's xy bounding circle's square (found through points sorted by x),
+    which gives the same result: a point outside that square is outside the
+    box.  Where boxes overlap, the lowest index wins, as there."""
     out = np.full(len(points), -1, dtype=np.int64)
     if not len(boxes) or not len(points):
         return out
+    boxes = np.asarray(boxes, dtype=np.float64)
     radius = 0.5 * np.linalg.norm(boxes[:, 3:5], axis=1)
     order = np.argsort(points[:, 0], kind='stable')
     xs = points[order, 0]
     lo = np.searchsorted(xs, boxes[:, 0] - radius, 'left')
     hi = np.searchsorted(xs, boxes[:, 0] + radius, 'right')
-    cand = np.zeros(len(points), dtype=bool)
+    pair_pts, pair_box = [], []
     for b, (i, j) in enumerate(zip(lo, hi)):
         idx = order[i:j]
-        cand[idx[np.abs(points[idx, 1] - boxes[b, 1]) <= radius[b]]] = True
-    sel = np.flatnonzero(cand)
-    out[sel] = points_in_boxes(points[sel], boxes)
+        idx = idx[np.abs(points[idx, 1] - boxes[b, 1]) <= radius[b]]
+        pair_pts.append(idx)
+        pair_box.append(np.full(len(idx), b, dtype=np.int64))
+    pts_i = np.concatenate(pair_pts)
+    box_i = np.concatenate(pair_box)
+    if not len(pts_i):
+        return out
+    bx = boxes[box_i]
+    d = points[pts_i, :3] - bx[:, :3]
+    c, s = np.cos(bx[:, 6]), np.sin(bx[:, 6])
+    inside = ((np.abs(d[:, 0] * c + d[:, 1] * s) <= bx[:, 3] / 2)
+              & (np.abs(-d[:, 0] * s + d[:, 1] * c) <= bx[:, 4] / 2)
+              & (np.abs(d[:, 2]) <= bx[:, 5] / 2))
+    # pairs run in increasing box order, so each point's first inside pair
+    # (np.unique's return_index is the first occurrence) has its lowest box
+    hit, first = np.unique(pts_i[inside], return_index=True)
+    out[hit] = box_i[inside][first]
     return out
 
 

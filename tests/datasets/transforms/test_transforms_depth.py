@@ -71,3 +71,26 @@ def test_depth_maps_without_bda_and_empty_boxes(make_results):
     ref_depth, ref_box = brute_force(r['points'], r['gt_bboxes_3d'], r, 0.5)
     np.testing.assert_allclose(out['gt_depth'], ref_depth, rtol=1e-6, atol=1e-5)
     assert (out['gt_depth_box'] == -1).all()
+
+
+def test_box_index_of_points_equals_points_in_boxes_with_overlaps():
+    """The candidate-pair search gives points_in_boxes' answer, overlapping
+    boxes (lowest index wins), rotated boxes and points on no box included."""
+    from iabev_plugin.datasets.transforms.depth import box_index_of_points
+    from iabev_plugin.structures.boxes import points_in_boxes
+    rng = np.random.default_rng(3)
+    boxes = np.concatenate([
+        rng.uniform(-8, 8, (12, 3)), rng.uniform(0.5, 5, (12, 3)),
+        rng.uniform(-np.pi, np.pi, (12, 1))], 1)
+    boxes[6:9, :3] = boxes[0, :3] + rng.uniform(-0.5, 0.5, (3, 3))  # overlaps
+    points = rng.uniform(-10, 10, (20000, 3))
+    expected = points_in_boxes(points, boxes)
+    got = box_index_of_points(points, boxes)
+    assert (expected >= 0).sum() > 400 and len(np.unique(expected)) > 8
+    in_each = np.stack([points_in_boxes(points, boxes[i:i + 1]) == 0
+                        for i in range(len(boxes))], 1)
+    assert (in_each.sum(1) > 1).sum() > 20        # the overlaps are exercised
+    np.testing.assert_array_equal(got, expected)
+    assert (box_index_of_points(points[:0], boxes) == -1).all()
+    np.testing.assert_array_equal(
+        box_index_of_points(points, boxes[:0]), -np.ones(len(points)))
