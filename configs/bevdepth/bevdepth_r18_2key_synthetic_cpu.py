@@ -76,7 +76,11 @@ model = dict(
     depth_loss=dict(depth_bins=depth_bins),
 )
 
-max_iters = 1000
+# 1600 iterations of batch 2 (20 epochs of the 160 train key frames): the
+# budget of a 15-minute demo.  Measured on synthetic val (seed 0): mAP 0.053
+# at 600 iterations, 0.120 at 1000, 0.155 at 1600; fewer, larger batches
+# (4 x 500: 0.081) and batch 1 (1 x 2000: 0.025) were worse.
+max_iters = 1600
 # bfloat16 autocast: about 2x faster steps on CPUs with AMX / AVX512-BF16
 # (parameters, optimizer state and the depth losses stay float32).
 # The fused AdamW kernel: about 2.5x faster than the per-parameter loop on CPU.
