@@ -1,6 +1,20 @@
 # Small IA-BEV for a 2-core CPU on the synthetic world (the demo): the CPU
-# BEVDepth config with only the depth components and losses swapped.
+# BEVDepth config with only the depth components and losses swapped, and a
+# shorter schedule.
 _base_ = ['../bevdepth/bevdepth_r18_2key_synthetic_cpu.py']
+
+# 1200 iterations: an IA-BEV step (stereo, instance parsing, SPM decoders)
+# costs ~0.52 s against BEVDepth's ~0.35 s on 2 cores, so IA-BEV's 1200
+# take about the wall-clock time of BEVDepth's 1600 and `make demo` stays
+# under 15 minutes.  (At equal iterations, 1000 each, see the README.)
+max_iters = 1200
+param_scheduler = [
+    dict(type='LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),
+    dict(type='CosineAnnealingLR', by_epoch=False, begin=50, end=max_iters,
+         eta_min=1e-5),
+]
+train_cfg = dict(max_iters=max_iters, val_interval=max_iters)
+default_hooks = dict(checkpoint=dict(interval=max_iters))
 
 stereo_channels = 16
 # The baseline's pipelines plus the 2D instances.  The demo world is small:

@@ -195,9 +195,11 @@ def run_demo(work_dir: str = 'work_dirs/demo',
              progress: bool = True) -> Dict[str, Any]:
     """Render (if needed), train, evaluate and draw; returns the summary.
 
-    With ``compare`` the baseline config is trained too, with the same data,
-    schedule and seed, into ``work_dir/baseline``, and both are printed side
-    by side.
+    With ``compare`` the baseline config is trained too, on the same data
+    with the same seed and ``cfg_options``, each with its own config's
+    schedule (the CPU configs: BEVDepth 1600 iterations, IA-BEV 1200, about
+    the same training time), into ``work_dir/baseline``, and both are
+    printed side by side.
     """
     t_start = time.time()
     ensure_synthetic_dataset(data_root, num_scenes, samples_per_scene,

@@ -21,8 +21,9 @@ def add_parser(sub) -> None:
     p.add_argument('--seed', type=int, default=DEFAULT_WORLD['seed'])
     p.add_argument('--cfg-options', nargs='+', action=DictAction)
     p.add_argument('--compare', action='store_true',
-                   help='also train the BEVDepth baseline with the same data, '
-                   'schedule and seed, and print both side by side')
+                   help='also train the BEVDepth baseline (same data, seed and '
+                   '--cfg-options; its own config\'s schedule) and print both '
+                   'side by side')
     p.add_argument('--no-progress', action='store_true')
     p.set_defaults(func=run)
 

@@ -33,6 +33,11 @@ IABEV_MODEL_KEYS = ('model.type', 'model.img_neck.return_stereo_feat',
                     'model.instance_parser', 'model.stereo',
                     'model.instance_depth_loss')
 IABEV_VARIABLES = ('stereo_channels', 'stereo_groups', 'stereo_conv_channels')
+# The CPU demo config may also shorten the schedule (an IA-BEV step costs
+# more on 2 cores; the demo has a 15-minute budget), and nothing else.
+SCHEDULE_KEYS = ('max_iters', 'param_scheduler', 'train_cfg.max_iters',
+                 'train_cfg.val_interval', 'default_hooks.checkpoint.interval')
+CPU_DEMO_IABEV = 'iabev/iabev_r18_2key_synthetic_cpu.py'
 
 # Parameter counts in closed form (BEVDepth R50 widths of
 # configs/_base_/models/bevdepth_r50.py).
@@ -222,10 +227,15 @@ def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
     base = _flat_config(bevdepth_rel, drop_instances=True)
     changed = _differing(ia, base)
     assert changed, 'the configs are identical'
+    allowed = IABEV_VARIABLES + (
+        SCHEDULE_KEYS if iabev_rel == CPU_DEMO_IABEV else ())
     outside = {k for k in changed
-               if not k.startswith(IABEV_MODEL_KEYS) and
-               k not in IABEV_VARIABLES}
+               if not k.startswith(IABEV_MODEL_KEYS) and k not in allowed}
     assert not outside, sorted(outside)
+    if iabev_rel == CPU_DEMO_IABEV:
+        cfg = _load(iabev_rel)
+        assert cfg.train_cfg.max_iters == cfg.max_iters == \
+            cfg.param_scheduler[-1].end == cfg.default_hooks.checkpoint.interval
     assert ia['model.type'] == 'IABEV' and base['model.type'] == 'BEVDepth'
     # SPM wraps the parent's DepthNet unchanged
     cfg_ia, cfg_base = _load(iabev_rel), _load(bevdepth_rel)
