@@ -7,7 +7,7 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: install test demo clean
+.PHONY: install test demo demo-bevdepth clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -24,6 +24,11 @@ test: install
 
 demo: install
 	$(PY) -m iabev_plugin demo
+
+# the BEVDepth baseline alone (the same world, its own CPU config)
+demo-bevdepth: install
+	$(PY) -m iabev_plugin demo --work-dir work_dirs/demo_bevdepth \
+		--config configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py
 
 clean:
 	rm -rf $(VENV) work_dirs

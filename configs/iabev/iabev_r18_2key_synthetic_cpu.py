@@ -3,11 +3,11 @@
 # shorter schedule.
 _base_ = ['../bevdepth/bevdepth_r18_2key_synthetic_cpu.py']
 
-# 1200 iterations: an IA-BEV step (stereo, instance parsing, SPM decoders)
-# costs ~0.52 s against BEVDepth's ~0.35 s on 2 cores, so IA-BEV's 1200
-# take about the wall-clock time of BEVDepth's 1600 and `make demo` stays
-# under 15 minutes.  (At equal iterations, 1000 each, see the README.)
-max_iters = 1200
+# 1000 iterations: an IA-BEV step (stereo, instance parsing, SPM decoders,
+# 2D instance loading) costs ~0.58 s against BEVDepth's ~0.35 s on 2 cores,
+# so IA-BEV's 1000 take about the wall-clock time of BEVDepth's 1600 and
+# `make demo` stays under 15 minutes.
+max_iters = 1000
 param_scheduler = [
     dict(type='LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),
     dict(type='CosineAnnealingLR', by_epoch=False, begin=50, end=max_iters,

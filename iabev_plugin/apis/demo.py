@@ -197,7 +197,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
 
     With ``compare`` the baseline config is trained too, on the same data
     with the same seed and ``cfg_options``, each with its own config's
-    schedule (the CPU configs: BEVDepth 1600 iterations, IA-BEV 1200, about
+    schedule (the CPU configs: BEVDepth 1600 iterations, IA-BEV 1000, about
     the same training time), into ``work_dir/baseline``, and both are
     printed side by side.
     """
