@@ -55,7 +55,7 @@ def build(config: str, data_root: str):
     from mmengine.registry import DefaultScope, init_default_scope
 
     from iabev_plugin.apis.demo import set_data_root
-    from iabev_plugin.commands._config import load_config
+    from iabev_plugin.utils.config import load_config
     from iabev_plugin.registry import DATASETS, MODELS, OPTIM_WRAPPERS
     cfg = load_config(str(REPO / config), None, '/tmp/bench_train_step_speed')
     set_data_root(cfg, cfg.get('data_root', data_root), data_root)

@@ -81,10 +81,12 @@ model = dict(
 # at 600 iterations, 0.120 at 1000, 0.155 at 1600; fewer, larger batches
 # (4 x 500: 0.081) and batch 1 (1 x 2000: 0.025) were worse.
 max_iters = 1600
-# bfloat16 autocast: about 2x faster steps on CPUs with AMX / AVX512-BF16
-# (parameters, optimizer state and the depth losses stay float32).
+# Precision from the hardware (dtype='auto'): bfloat16 autocast on CPUs with
+# AMX / AVX512-BF16 (about 2x faster steps; parameters, optimizer state and
+# the depth losses stay float32), float32 on CPUs that would emulate bfloat16
+# (10x slower there).
 # The fused AdamW kernel: about 2.5x faster than the per-parameter loop on CPU.
-optim_wrapper = dict(type='AutocastOptimWrapper', dtype='bfloat16',
+optim_wrapper = dict(type='AutocastOptimWrapper', dtype='auto',
                      optimizer=dict(lr=2e-3, weight_decay=1e-4, fused=True))
 param_scheduler = [
     dict(type='LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),

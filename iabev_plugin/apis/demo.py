@@ -140,20 +140,25 @@ def print_summary(title: str, metrics: Dict[str, float],
             print(f'  {key:<24} {metrics[key]:8.4f}')
 
 
+def _precision_of(runner) -> Optional[Dict[str, Any]]:
+    """The training precision the run used, with the CPU facts it was chosen
+    from (None for an optimizer wrapper that does not choose)."""
+    choice = getattr(runner.optim_wrapper, 'precision', None)
+    return choice.as_dict() if choice is not None else None
+
+
 def train_and_evaluate(config: str, work_dir: str, data_root: str,
                        cfg_options: Optional[Dict[str, Any]] = None
                        ) -> Dict[str, Any]:
     """Train ``config`` on the synthetic world, test it, draw; the summary."""
-    from mmengine.runner import Runner
-
-    from iabev_plugin.commands._config import load_config
+    from iabev_plugin.utils.config import build_runner, load_config
 
     t_start = time.time()
     cfg = load_config(config, cfg_options, work_dir)
     set_data_root(cfg, cfg.get('data_root', data_root), data_root)
     # Evaluate once, after training (the test pass below), not twice.
     cfg.train_cfg.val_interval = cfg.train_cfg.max_iters + 1
-    runner = Runner.from_cfg(cfg)
+    runner = build_runner(cfg)
     runner.train()
     t_train = time.time()
     metrics = runner.test()
@@ -163,6 +168,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         config=config, data_root=data_root, work_dir=work_dir,
         model=cfg.model.type, max_iters=cfg.train_cfg.max_iters,
         seed=cfg.get('randomness', {}).get('seed'),
+        precision=_precision_of(runner),
         seconds=dict(train=t_train - t_start, test=t_test - t_train),
         metrics={k: float(v) for k, v in metrics.items()},
         pictures=[str(p) for p in pictures])

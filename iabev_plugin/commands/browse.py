@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
 
     import iabev_plugin  # noqa: F401  (registers the iabev modules)
     from ..visualization import save_image
-    from ._config import load_config
+    from iabev_plugin.utils.config import load_config
 
     if args.scale <= 0:
         raise ValueError(f'--scale: expected a positive number, got '

@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     from ..engine.distributed import prepare_cpu_distributed
-    from ._config import build_runner, load_config
+    from iabev_plugin.utils.config import build_runner, load_config
 
     if not osp.isfile(args.checkpoint):
         raise FileNotFoundError(f'checkpoint {args.checkpoint!r} does not exist')

@@ -26,8 +26,10 @@ def add_parser(sub) -> None:
 
 def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
     """``--amp``: mmengine's ``AmpOptimWrapper`` (float16 + loss scaling) on a
-    GPU, our ``AutocastOptimWrapper`` (bfloat16, no scaling) elsewhere, since
-    mmengine's refuses to run without an accelerator."""
+    GPU, our ``AutocastOptimWrapper`` elsewhere (mmengine's refuses to run
+    without an accelerator) with ``dtype='auto'``: bfloat16 only on a CPU that
+    runs it natively, float32 on one that would emulate it
+    (:mod:`iabev_plugin.engine.precision`)."""
     import torch
     cuda = torch.cuda.is_available() if cuda is None else cuda
     wrapper = cfg.optim_wrapper
@@ -37,13 +39,13 @@ def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
             wrapper.pop(key, None)
     else:
         wrapper.type = 'AutocastOptimWrapper'
-        wrapper.dtype = 'bfloat16'
+        wrapper.dtype = 'auto'
 
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
     from ..engine.distributed import prepare_cpu_distributed
-    from ._config import build_runner, load_config
+    from iabev_plugin.utils.config import build_runner, load_config
 
     cfg = load_config(args.config, args.cfg_options, args.work_dir)
     cfg.launcher = args.launcher

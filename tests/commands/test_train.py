@@ -254,7 +254,7 @@ def test_amp_flag_picks_the_wrapper_the_device_supports():
     cpu = Config(base)
     apply_amp(cpu, cuda=False)
     assert cpu.optim_wrapper.type == 'AutocastOptimWrapper'
-    assert cpu.optim_wrapper.dtype == 'bfloat16'
+    assert cpu.optim_wrapper.dtype == 'auto'
     gpu = Config(base)
     apply_amp(gpu, cuda=True)
     assert gpu.optim_wrapper.type == 'AmpOptimWrapper'

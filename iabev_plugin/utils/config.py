@@ -1,4 +1,5 @@
-"""Loading a config for the train / test / browse commands."""
+"""Loading a config and building its runner: what the train / test / browse
+commands, the demo and the benchmarks share."""
 from __future__ import annotations
 
 import difflib
