@@ -55,7 +55,7 @@ from torch import Tensor
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from iabev_plugin.models.depth.object_pixels import ObjectPixels  # noqa: E402
+from iabev_plugin.structures.object_pixels import ObjectPixels  # noqa: E402
 from iabev_plugin.models.depth.self_boosting_stereo import (  # noqa: E402
     SelfBoostingStereo)
 from iabev_plugin.utils.io import atomic_write  # noqa: E402

@@ -13,7 +13,6 @@ data_root = 'data/synthetic_demo/'
 input_size = (128, 352)
 bev_grid = dict(x=[-51.2, 51.2, 1.6], y=[-51.2, 51.2, 1.6], z=[-5.0, 3.0, 8.0])
 depth_bins = [2.0, 58.0, 1.0]
-num_depth_bins = 56
 context_channels = 32
 bev_channels = context_channels * 2
 
@@ -63,7 +62,7 @@ model = dict(
     img_neck=dict(in_channels=[32, 64, 128, 256], out_channels=[32, 32, 32, 32]),
     depth_net=dict(in_channels=128, mid_channels=64,
                    context_channels=context_channels,
-                   depth_channels=num_depth_bins),
+                   depth_bins=depth_bins),
     view_transformer=dict(bev=bev_grid, depth_bins=depth_bins),
     bev_encoder=dict(
         trunk=dict(in_channels=bev_channels, base_channels=bev_channels),

@@ -23,7 +23,7 @@ stereo_channels = 16
 instances2d = dict(type='iabev.LoadInstances2D', source='segmentor',
                    file='instances2d/segmentor.json',
                    data_root=_base_.data_root,
-                   classes=_base_.class_names, score_thr=0.3,
+                   classes=_base_.class_names,
                    cache_size=2400)
 # LoadInstances2D goes right before packing.
 train_pipeline = (_base_.train_pipeline[:-1] + [instances2d]

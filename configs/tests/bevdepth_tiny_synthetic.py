@@ -29,7 +29,6 @@ class_names = [
 input_size = (64, 160)                 # (H, W), multiples of 32
 bev_grid = dict(x=[-51.2, 51.2, 3.2], y=[-51.2, 51.2, 3.2], z=[-5.0, 3.0, 8.0])
 depth_bins = [2.0, 58.0, 4.0]          # 14 bins
-num_depth_bins = 14
 img_base_channels = 16                 # ResNet-18 stages: 16, 32, 64, 128
 neck_channels = 8                      # 4 levels -> 32 channels at stride 16
 context_channels = 8
@@ -42,7 +41,7 @@ ida_aug_conf = dict(final_dim=input_size, resize_lim=(0.91, 1.0),
 bda_aug_conf = dict(rot_lim=(-22.5, 22.5), scale_lim=(0.95, 1.05),
                     flip_dx_ratio=0.5, flip_dy_ratio=0.5)
 instances2d = dict(source='segmentor', file='instances2d/segmentor.json',
-                   data_root=data_root, classes=class_names, score_thr=0.3)
+                   data_root=data_root, classes=class_names)
 train_pipeline = [
     dict(type='iabev.LoadMultiViewImages'),
     dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
@@ -89,7 +88,7 @@ model = dict(
                   out_channels=[neck_channels] * 4),
     depth_net=dict(in_channels=neck_channels * 4, mid_channels=16,
                    context_channels=context_channels,
-                   depth_channels=num_depth_bins),
+                   depth_bins=depth_bins),
     view_transformer=dict(bev=bev_grid, depth_bins=depth_bins),
     bev_encoder=dict(
         trunk=dict(in_channels=bev_channels, base_channels=bev_channels),

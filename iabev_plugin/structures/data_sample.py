@@ -6,8 +6,6 @@ moves all of it.
 """
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from mmengine.structures import BaseDataElement, InstanceData
 
@@ -135,7 +133,3 @@ class Det3DDataSample(BaseDataElement):
     def gt_depth_box(self) -> None:
         del self._gt_depth_box
 
-
-def stack_geometry(samples: Any, key: str) -> torch.Tensor:
-    """Stack one geometry field over a batch of samples: (B, ...)."""
-    return torch.stack([s.geometry[key] for s in samples])

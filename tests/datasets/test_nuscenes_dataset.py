@@ -485,7 +485,7 @@ def test_segmentor_instances_on_synthetic_world(synthetic_infos):
                      test_mode=True),
                 dict(type='iabev.LoadInstances2D', source='segmentor',
                      file='instances2d/segmentor.json',
-                     data_root=str(synthetic_infos['root']), score_thr=0.3),
+                     data_root=str(synthetic_infos['root'])),
                 dict(type='iabev.PackTemporalInputs')]
     ds = NuScenesTemporalDataset(str(synthetic_infos['val']),
                                  data_root=str(synthetic_infos['root']),
@@ -497,4 +497,6 @@ def test_segmentor_instances_on_synthetic_world(synthetic_infos):
     assert matched.sum() >= 0.5 * cur.sum() > 0
     agree = (inst.labels[matched] == gt.labels_3d[inst.gt_index[matched]])
     assert agree.float().mean() > 0.8
-    assert (inst.scores >= 0.3).all()
+    # every score is loaded (the InstanceParser filters), low ones too
+    assert ((inst.scores > 0) & (inst.scores <= 1)).all()
+    assert (inst.scores < 0.3).any()

@@ -3,9 +3,8 @@ import pytest
 import torch
 from mmengine.structures import InstanceData
 
-from iabev_plugin.structures.data_sample import (CameraGeometry,
-                                                 Det3DDataSample,
-                                                 stack_geometry)
+from iabev_plugin.structures.camera_geometry import BatchCameraGeometry
+from iabev_plugin.structures.data_sample import CameraGeometry, Det3DDataSample
 
 
 def make_sample(seed):
@@ -41,6 +40,7 @@ def test_to_moves_nested_geometry_and_stack():
     assert d.geometry.cam2img.dtype == torch.float64
     assert d.gt_depth.dtype == torch.float64
     torch.testing.assert_close(d.geometry.bda, s.geometry.bda.double())
-    batch = stack_geometry([make_sample(1), make_sample(2)], 'bda')
-    assert batch.shape == (2, 4, 4)
-    torch.testing.assert_close(batch[0], s.geometry.bda)
+    batch = BatchCameraGeometry.from_samples([make_sample(1), make_sample(2)])
+    assert batch['bda'].shape == (2, 4, 4) and batch.bda is batch['bda']
+    torch.testing.assert_close(batch['bda'][0], s.geometry.bda)
+    torch.testing.assert_close(batch['cam2img'][1], make_sample(2).geometry.cam2img)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from iabev_plugin.models.depth.object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 from iabev_plugin.visualization.common import PANEL_BG
 from iabev_plugin.visualization.stereo_rounds import (BACKGROUND_COLOR,
                                                       CAPTION_HEIGHT,

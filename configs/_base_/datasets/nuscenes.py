@@ -29,7 +29,6 @@ input_size = (256, 704)           # (H, W) of the network input
 # an oracle, so only meant for training / analysis, not for reported results).
 instances2d_source = 'segmentor'
 instances2d_file = 'instances2d/segmentor.json'
-instances2d_score_thr = 0.3
 
 # BEVDepth's augmentation (ida_aug_conf / bda_aug_conf) for 1600x900 images.
 ida_aug_conf = dict(
@@ -51,8 +50,7 @@ train_pipeline = [
     dict(type='iabev.BEVAug', **bda_aug_conf),
     dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
     dict(type='iabev.LoadInstances2D', source=instances2d_source,
-         file=instances2d_file, data_root=data_root, classes=class_names,
-         score_thr=instances2d_score_thr),
+         file=instances2d_file, data_root=data_root, classes=class_names),
     dict(type='iabev.PackTemporalInputs'),
 ]
 test_pipeline = [
@@ -62,8 +60,7 @@ test_pipeline = [
     dict(type='iabev.BEVAug', **bda_aug_conf, test_mode=True),
     dict(type='iabev.PointsToDepthMaps', min_depth=1.0),  # for DepthMetric
     dict(type='iabev.LoadInstances2D', source=instances2d_source,
-         file=instances2d_file, data_root=data_root, classes=class_names,
-         score_thr=instances2d_score_thr),
+         file=instances2d_file, data_root=data_root, classes=class_names),
     dict(type='iabev.PackTemporalInputs'),
 ]
 

@@ -9,8 +9,7 @@ bda_aug_conf = dict(rot_lim=(-22.5, 22.5), scale_lim=(0.95, 1.05),
                     flip_dx_ratio=0.5, flip_dy_ratio=0.5)
 instances2d = dict(source={{_base_.instances2d_source}},
                    file={{_base_.instances2d_file}},
-                   data_root={{_base_.data_root}}, classes={{_base_.class_names}},
-                   score_thr={{_base_.instances2d_score_thr}})
+                   data_root={{_base_.data_root}}, classes={{_base_.class_names}})
 train_pipeline = [
     dict(type='iabev.LoadMultiViewImages'),
     dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),

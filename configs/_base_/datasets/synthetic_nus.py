@@ -12,7 +12,6 @@ data_root = 'data/synthetic/'
 input_size = (256, 704)
 instances2d_source = 'segmentor'
 instances2d_file = 'instances2d/segmentor.json'
-instances2d_score_thr = 0.3
 class_names = [
     'car', 'truck', 'construction_vehicle', 'bus', 'trailer', 'barrier',
     'motorcycle', 'bicycle', 'pedestrian', 'traffic_cone'
@@ -37,8 +36,7 @@ train_pipeline = [
     dict(type='iabev.BEVAug', **bda_aug_conf),
     dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
     dict(type='iabev.LoadInstances2D', source=instances2d_source,
-         file=instances2d_file, data_root=data_root, classes=class_names,
-         score_thr=instances2d_score_thr),
+         file=instances2d_file, data_root=data_root, classes=class_names),
     dict(type='iabev.PackTemporalInputs'),
 ]
 test_pipeline = [
@@ -48,8 +46,7 @@ test_pipeline = [
     dict(type='iabev.BEVAug', **bda_aug_conf, test_mode=True),
     dict(type='iabev.PointsToDepthMaps', min_depth=1.0),  # for DepthMetric
     dict(type='iabev.LoadInstances2D', source=instances2d_source,
-         file=instances2d_file, data_root=data_root, classes=class_names,
-         score_thr=instances2d_score_thr),
+         file=instances2d_file, data_root=data_root, classes=class_names),
     dict(type='iabev.PackTemporalInputs'),
 ]
 

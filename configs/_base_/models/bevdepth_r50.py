@@ -2,7 +2,6 @@
 # BEVDepth's official bev_depth_lss_r50_256x704_128x128_24e_2key values).
 bev_grid = dict(x=[-51.2, 51.2, 0.8], y=[-51.2, 51.2, 0.8], z=[-5.0, 3.0, 8.0])
 depth_bins = [2.0, 58.0, 0.5]          # 112 bins
-num_depth_bins = 112
 context_channels = 80
 num_frames = 2
 feat_stride = 16
@@ -24,7 +23,7 @@ model = dict(
                   out_channels=[128, 128, 128, 128]),
     depth_net=dict(type='DepthNet', in_channels=512, mid_channels=512,
                    context_channels=context_channels,
-                   depth_channels=num_depth_bins),
+                   depth_bins=depth_bins),
     view_transformer=dict(type='LSSViewTransformer', bev=bev_grid,
                           depth_bins=depth_bins, feat_stride=feat_stride),
     bev_encoder=dict(

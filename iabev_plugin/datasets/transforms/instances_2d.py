@@ -284,7 +284,6 @@ class LoadInstances2D(BaseTransform):
         data_root: joined to a relative ``file``.
         classes: class names (the dataset's ``metainfo['classes']``); default
             the nuScenes ten.
-        score_thr: segmentor instances below this score are dropped.
         match_iou: IoU needed to give a segmentor instance a ``gt_index``.
         near: near-plane depth (m) used to clip boxes for the projection.
         min_pixels: instances with fewer visible augmented pixels are dropped.
@@ -300,7 +299,6 @@ class LoadInstances2D(BaseTransform):
                  file: Optional[str] = None,
                  data_root: str = '',
                  classes: Optional[Sequence[str]] = None,
-                 score_thr: float = 0.3,
                  match_iou: float = 0.5,
                  near: float = 0.1,
                  min_pixels: int = 1,
@@ -314,7 +312,6 @@ class LoadInstances2D(BaseTransform):
             else os.path.join(data_root, file)
         self.classes = tuple(classes) if classes is not None \
             else NUSCENES_CLASSES
-        self.score_thr = score_thr
         self.match_iou = match_iou
         self.near = near
         self.min_pixels = min_pixels
@@ -331,13 +328,13 @@ class LoadInstances2D(BaseTransform):
     def _decoded_segmentor_masks(self, rel_path: str,
                                  raw_hw: Tuple[int, int]) -> List[tuple]:
         """``(label, score, crop (h, w) uint8, x, y)`` of every instance of one
-        image with ``score >= score_thr`` and a non-empty mask (the crop is
-        the mask within its box, in original pixels)."""
+        image with a non-empty mask (the crop is the mask within its box, in
+        original pixels).  Every score is kept: the model's
+        :class:`~iabev_plugin.models.depth.InstanceParser` is the one place
+        that filters instances by score."""
         from pycocotools import mask as mask_utils
         out = []
         for r in self._segmentor_table().get(rel_path, []):
-            if r['score'] < self.score_thr:
-                continue
             seg = r['segmentation']
             if tuple(seg['size']) != tuple(raw_hw):
                 raise ValueError(
@@ -357,7 +354,7 @@ class LoadInstances2D(BaseTransform):
     def _segmentor_instances(self, rel_path: str, raw_hw: Tuple[int, int],
                              img_aug: np.ndarray, out_hw: Tuple[int, int]):
         """Labels (K,), scores (K,) and augmented masks (K, H', W') bool of
-        the segmentor instances of one image with ``score >= score_thr``."""
+        the segmentor instances of one image."""
         decoded = self._cache.get(
             ('segmentor', rel_path, tuple(raw_hw)),
             lambda: self._decoded_segmentor_masks(rel_path, raw_hw))

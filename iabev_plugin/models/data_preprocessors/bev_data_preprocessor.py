@@ -1,12 +1,13 @@
 """Batching for multi-camera, two-frame samples."""
 from __future__ import annotations
 
-from typing import Dict, List, Sequence
+from typing import Sequence
 
 import torch
 from mmengine.model import BaseDataPreprocessor
 
 from iabev_plugin.registry import MODELS
+from iabev_plugin.structures.camera_geometry import BatchCameraGeometry
 
 
 @MODELS.register_module()
@@ -18,8 +19,9 @@ class BEVDataPreprocessor(BaseDataPreprocessor):
 
     Output ``inputs``:
         ``imgs``: (B, F, N, 3, H, W) float, RGB, normalised by mean/std;
-        ``geometry``: every bundle entry stacked over the batch, e.g.
-        ``cam2img`` (B, F, N, 4, 4), ``bda`` (B, 4, 4).
+        ``geometry``: a :class:`~iabev_plugin.structures.BatchCameraGeometry`
+        (every bundle entry stacked over the batch, e.g. ``cam2img``
+        (B, F, N, 4, 4), ``bda`` (B, 4, 4), and the image size).
 
     Args:
         mean, std: per-channel RGB statistics on the 0-255 scale.
@@ -53,13 +55,8 @@ class BEVDataPreprocessor(BaseDataPreprocessor):
             imgs = imgs.flip(3)
         imgs = (imgs - self.mean) / self.std
         samples = data.get('data_samples') or []
-        geometry = self.stack_geometry(samples) if samples else {}
+        geometry = BatchCameraGeometry.from_samples(
+            samples, imgs.shape[-2:]) if samples else {}
         return dict(inputs=dict(imgs=imgs, geometry=geometry),
                     data_samples=samples)
 
-    @staticmethod
-    def stack_geometry(samples: List) -> Dict[str, torch.Tensor]:
-        out = {}
-        for key in samples[0].geometry.keys():
-            out[key] = torch.stack([s.geometry[key] for s in samples]).float()
-        return out

@@ -19,8 +19,6 @@ column c of the 4x4 matrix:
 """
 from __future__ import annotations
 
-from typing import Mapping
-
 import torch
 
 MLP_INPUT_DIM = 27
@@ -71,30 +69,3 @@ def build_mlp_input(cam2img: torch.Tensor, img_aug: torch.Tensor,
         _entries(bda, BDA_ENTRIES),
         cam2lidar[..., :3, :4].reshape(b, n, 12),
     ], dim=-1)
-
-
-def mlp_input_from_geometry(geometry: Mapping[str, torch.Tensor],
-                            frame: int = 0) -> torch.Tensor:
-    """:func:`build_mlp_input` from a batched geometry bundle.
-
-    Args:
-        geometry: dict with ``cam2img``, ``img_aug``, ``cam2lidar`` of shape
-            (B, F, N, 4, 4) (or (B, N, 4, 4) without the frame axis) and
-            ``bda`` (B, 4, 4).
-        frame: frame index to use when the frame axis is present (0 = T,
-            BEVDepth uses the key frame's parameters for every sweep).
-
-    Returns:
-        (B, N, 27).
-    """
-    mats = {}
-    for key in ('cam2img', 'img_aug', 'cam2lidar', 'bda'):
-        if key not in geometry:
-            raise KeyError(f'geometry: missing key {key!r}; expected cam2img, '
-                           f'img_aug, cam2lidar, bda')
-        mats[key] = geometry[key]
-    for key in ('cam2img', 'img_aug', 'cam2lidar'):
-        if torch.is_tensor(mats[key]) and mats[key].dim() == 5:
-            mats[key] = mats[key][:, frame]
-    return build_mlp_input(mats['cam2img'], mats['img_aug'],
-                           mats['cam2lidar'], mats['bda'])

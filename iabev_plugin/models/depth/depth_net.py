@@ -24,6 +24,7 @@ import torch.nn as nn
 from mmengine.model import BaseModule
 
 from iabev_plugin.registry import MODELS
+from iabev_plugin.structures.depth_bins import DepthBins
 from iabev_plugin.models.backbones.norm import build_norm_layer
 from iabev_plugin.models.backbones.resnet import BasicBlock
 from .camera_params import MLP_INPUT_DIM
@@ -193,7 +194,9 @@ class DepthNet(BaseModule):
         in_channels: channels of the image feature (512 after SECONDFPN).
         mid_channels: width of the shared trunk (BEVDepth: 512).
         context_channels: channels of the context output (BEVDepth: 80).
-        depth_channels: number of depth bins D (BEVDepth: 112).
+        depth_channels: number of depth bins D (BEVDepth: 112); or give
+            ``depth_bins`` ``[start, stop, step]`` and D is derived from them
+            (:class:`~iabev_plugin.structures.DepthBins`), as the configs do.
         mlp_input_dim: length of the camera descriptor (27).
         use_dcn: add BEVDepth's deformable 3x3 conv (groups ``dcn_groups``)
             after ASPP; needs torchvision (clear ImportError otherwise).
@@ -211,7 +214,8 @@ class DepthNet(BaseModule):
                  in_channels: int,
                  mid_channels: int,
                  context_channels: int,
-                 depth_channels: int,
+                 depth_channels: Optional[int] = None,
+                 depth_bins: Optional[Sequence[float]] = None,
                  mlp_input_dim: int = MLP_INPUT_DIM,
                  use_dcn: bool = False,
                  dcn_groups: int = 4,
@@ -223,6 +227,12 @@ class DepthNet(BaseModule):
         self.in_channels = in_channels
         self.mid_channels = mid_channels
         self.context_channels = context_channels
+        if (depth_channels is None) == (depth_bins is None):
+            raise ValueError('DepthNet: give exactly one of depth_channels and '
+                             f'depth_bins, got {depth_channels!r} and '
+                             f'{depth_bins!r}')
+        if depth_bins is not None:
+            depth_channels = DepthBins.of(depth_bins).count
         self.depth_channels = depth_channels
         self.mlp_input_dim = mlp_input_dim
         self.reduce_conv = nn.Sequential(

@@ -21,18 +21,19 @@ Rules, in order:
 3. A cell claimed by several objects goes to one of them, chosen by scatter
    ops over the flat candidate list:
 
-   * ``overlap='score'``: the highest score;
-   * ``overlap='nearest'``: the nearest object.  Per image, if every object
-     of the image has a known GT box (``gt_index >= 0`` and the sample has
-     ``gt_instances_3d`` and ``geometry``), nearness is the distance of its
-     GT box centre from the camera (what the GT-projection masks are layered
-     by; frame T-1 moves the frame-T box by ego motion only).  Otherwise the
-     image uses the larger box bottom ``y2`` as the nearer object (on a flat
-     road the nearer object's ground contact is lower in the image): mixing
-     the two scales inside one image would be meaningless.
+   * ``overlap='box_bottom'`` (default): the object whose box bottom ``y2``
+     is lower in the image, the nearer one on a flat road (its ground contact
+     is lower);
+   * ``overlap='score'``: the highest score.
 
    Ties go to the earlier object (higher score).  Objects left without a cell
    are dropped, so every object has at least one pixel.
+
+The parser reads only the inputs (the 2D instances), never the ground truth:
+the same rule runs in training and at inference, and predictions cannot
+depend on GT boxes (``tests/models/detectors/test_iabev.py``).  ``gt_index``
+(the instance's matched GT box, if the pipeline knows it) is passed through
+to :class:`ObjectPixels` for training-time analysis only.
 """
 from __future__ import annotations
 
@@ -44,14 +45,14 @@ from mmengine.model import BaseModule
 from iabev_plugin.registry import MODELS
 from iabev_plugin.structures.classes import (NUSCENES_CLASSES, SPM_GROUPS,
                                              class_to_group)
-from .object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 
 DEFAULT_STRIDE = 16
 # boxes thinner than this many augmented pixels are segmentation noise at any
 # feature stride we use
 DEFAULT_MIN_SIZE = 4.0
 DEFAULT_MAX_OBJECTS = 100
-OVERLAP_MODES = ('nearest', 'score')
+OVERLAP_MODES = ('box_bottom', 'score')
 _REQUIRED_FIELDS = ('boxes', 'labels', 'scores', 'masks', 'frame_index',
                     'img_index')
 _NUM_FRAMES = 2
@@ -83,7 +84,7 @@ class InstanceParser(BaseModule):
             cover for the cell to be an object pixel, in (0, 1].
         keep_best_cell: keep the best-covered cell of an object whose mask
             reaches ``mask_threshold`` nowhere.
-        overlap: ``'nearest'`` or ``'score'`` (module docstring).
+        overlap: ``'box_bottom'`` or ``'score'`` (module docstring).
         max_objects: at most this many objects per image (highest scores);
             ``None`` for no limit.
         init_cfg: mmengine init config (the module has no weights).
@@ -101,7 +102,7 @@ class InstanceParser(BaseModule):
                  min_size: float = DEFAULT_MIN_SIZE,
                  mask_threshold: float = 0.5,
                  keep_best_cell: bool = True,
-                 overlap: str = 'nearest',
+                 overlap: str = 'box_bottom',
                  max_objects: Optional[int] = DEFAULT_MAX_OBJECTS,
                  init_cfg: Optional[Union[dict, List[dict]]] = None) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -132,33 +133,6 @@ class InstanceParser(BaseModule):
                                         dtype=torch.int64), persistent=False)
 
     # ------------------------------------------------------------- gathering
-    def _gt_distance(self, sample, frame: int, img_index: torch.Tensor,
-                     gt_index: torch.Tensor) -> torch.Tensor:
-        """(K,) camera distance (m) of each object's GT box centre, NaN where
-        unknown."""
-        dist = torch.full(gt_index.shape, float('nan'),
-                          device=gt_index.device)
-        if not (hasattr(sample, 'gt_instances_3d') and
-                hasattr(sample, 'geometry')) or not len(gt_index):
-            return dist
-        boxes = sample.gt_instances_3d.bboxes_3d.to(gt_index.device)
-        if len(gt_index) and int(gt_index.max()) >= len(boxes):
-            raise ValueError(
-                f'instances_2d.gt_index: values up to {int(gt_index.max())} '
-                f'but gt_instances_3d has {len(boxes)} boxes')
-        geom = sample.geometry
-        cam2lidar = geom['cam2lidar'][frame].to(dist)               # (N, 4, 4)
-        # augmented LiDAR(T) -> LiDAR(T) [-> LiDAR(T-1)] -> camera n
-        to_lidar = torch.linalg.inv(geom['bda'].to(dist))
-        if frame == 1:
-            to_lidar = torch.linalg.inv(geom['prev2cur'].to(dist)) @ to_lidar
-        bev2cam = torch.linalg.inv(cam2lidar) @ to_lidar              # (N, 4, 4)
-        known = gt_index >= 0
-        centre = boxes[gt_index.clamp(min=0), :3].to(dist)
-        centre = torch.cat([centre, torch.ones_like(centre[:, :1])], 1)
-        cam = (bev2cam[img_index] @ centre[:, :, None])[:, :3, 0]
-        return torch.where(known, cam.norm(dim=1), dist)
-
     def _gather(self, data_samples: Sequence, frame: int, num_cams: int,
                 img_hw: Tuple[int, int], device: torch.device
                 ) -> Optional[Dict[str, torch.Tensor]]:
@@ -194,11 +168,7 @@ class InstanceParser(BaseModule):
                 label=inst.labels.to(device)[idx].long(),
                 score=inst.scores.to(device, torch.float32)[idx],
                 image=b * num_cams + img.long(), camera=img.long(),
-                gt_index=gt.long(),
-                distance=self._gt_distance(sample, frame, img.long(),
-                                           gt.long())
-                if self.overlap == 'nearest' else
-                torch.full(gt.shape, float('nan'), device=device)))
+                gt_index=gt.long()))
         if not parts:
             return None
         out = {k: torch.cat([p[k] for p in parts]) for k in parts[0]}
@@ -227,18 +197,11 @@ class InstanceParser(BaseModule):
             obj = {k: v[keep] for k, v in obj.items()}
         return obj
 
-    def _overlap_key(self, obj: Dict[str, torch.Tensor],
-                     num_images: int) -> torch.Tensor:
+    def _overlap_key(self, obj: Dict[str, torch.Tensor]) -> torch.Tensor:
         """(K,) float key, larger wins a contested cell."""
         if self.overlap == 'score':
             return obj['score']
-        known = ~torch.isnan(obj['distance'])
-        all_known = torch.ones(num_images, dtype=torch.int64,
-                               device=known.device)
-        all_known.scatter_reduce_(0, obj['image'], known.long(), reduce='amin')
-        return torch.where(all_known[obj['image']].bool(),
-                           -torch.nan_to_num(obj['distance']),
-                           obj['box'][:, 3])
+        return obj['box'][:, 3]
 
     # ---------------------------------------------------------------- forward
     def forward(self, data_samples: Sequence, frame: int, num_cams: int,
@@ -289,7 +252,7 @@ class InstanceParser(BaseModule):
         # contested cells: the largest key wins, then the lowest object index
         k, cell = cand.nonzero(as_tuple=True)
         pix = obj['image'][k] * (h * w) + cell
-        key = self._overlap_key(obj, num_images)[k]
+        key = self._overlap_key(obj)[k]
         num_cells = num_images * h * w
         top_key = torch.full((num_cells,), -float('inf'), device=device)
         top_key.scatter_reduce_(0, pix, key, reduce='amax')

@@ -49,16 +49,16 @@ from mmengine.model import BaseModule
 from torch import Tensor
 
 from iabev_plugin.models.backbones.norm import build_norm_layer
-from iabev_plugin.models.view_transformers.frustum import depth_bin_centers
 from iabev_plugin.ops.homography import (MIN_PREV_DEPTH, bilinear_sample,
                                          pixels_to_cells,
                                          warp_depth_hypotheses)
 from iabev_plugin.ops.sparse_conv import SparseSites, SubMConv3d
 from iabev_plugin.registry import MODELS
-from .object_pixels import ObjectPixels
+from iabev_plugin.structures.depth_bins import DEFAULT_DEPTH_BINS, DepthBins
+from iabev_plugin.structures.object_pixels import ObjectPixels
 
 __all__ = ['SelfBoostingStereo', 'SparseMatcher', 'add_stereo_logits',
-           'scatter_object_pixels', 'stereo_geometry', 'hypotheses_to_bins']
+           'scatter_object_pixels', 'hypotheses_to_bins']
 
 COSTS = ('group_correlation', 'correlation', 'concat')
 SCORES = ('conv', 'correlation')
@@ -75,21 +75,6 @@ _NORM_EPS = 1e-6
 # Floor of the interpolated mass sum before renormalising (the range always
 # contains a bin centre, so this only guards rounding).
 _MIN_MASS = 1e-12
-
-
-def stereo_geometry(geometry: Dict[str, Tensor]) -> Dict[str, Tensor]:
-    """Keyword arguments of :meth:`SelfBoostingStereo.forward` from the
-    batched geometry bundle (``cam2img`` / ``img_aug`` (B, F, N, 4, 4) with
-    F index 0 = T, 1 = T-1; ``cur2prev_cam`` (B, N, 4, 4))."""
-    for key in ('cam2img', 'img_aug', 'cur2prev_cam'):
-        if key not in geometry:
-            raise KeyError(f'stereo_geometry: geometry has no {key!r}; '
-                           f'expected cam2img, img_aug, cur2prev_cam')
-    return dict(cam2img_cur=geometry['cam2img'][:, 0],
-                cam2img_prev=geometry['cam2img'][:, 1],
-                img_aug_cur=geometry['img_aug'][:, 0],
-                img_aug_prev=geometry['img_aug'][:, 1],
-                cur2prev_cam=geometry['cur2prev_cam'])
 
 
 def scatter_object_pixels(values: Tensor, objects: ObjectPixels,
@@ -241,7 +226,7 @@ class SelfBoostingStereo(BaseModule):
 
     def __init__(self,
                  in_channels: int = 64,
-                 depth_bins: Sequence[float] = (2.0, 58.0, 0.5),
+                 depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
                  rounds: int = 2,
                  num_hypotheses: Sequence[int] = (12, 20, 20),
                  sigma_thr: float = 1.0,
@@ -261,10 +246,7 @@ class SelfBoostingStereo(BaseModule):
                  log_eps: float = 1e-4,
                  init_cfg: Optional[dict] = None):
         super().__init__(init_cfg=init_cfg)
-        if len(depth_bins) != 3 or depth_bins[2] <= 0 or \
-                depth_bins[1] <= depth_bins[0]:
-            raise ValueError(f'SelfBoostingStereo.depth_bins: expected '
-                             f'[start, stop, step > 0], got {depth_bins}')
+        bins = DepthBins.of(depth_bins)
         if not 0 <= rounds <= MAX_ROUNDS:
             raise ValueError(f'SelfBoostingStereo.rounds: expected 0..'
                              f'{MAX_ROUNDS}, got {rounds}')
@@ -292,12 +274,12 @@ class SelfBoostingStereo(BaseModule):
             raise ValueError('SelfBoostingStereo: expected sigma_thr >= 0, '
                              'range_sigmas > 0, temperature > 0, log_eps > 0')
         self.in_channels = int(in_channels)
-        self.depth_bins = tuple(float(v) for v in depth_bins)
+        self.depth_bins = bins.as_tuple()
         self.rounds = int(rounds)
         self.num_hypotheses = tuple(int(n) for n in num_hypotheses)
         self.sigma_thr = float(sigma_thr)
         self.range_sigmas = float(range_sigmas)
-        self.min_half_range = float(depth_bins[2] if min_half_range is None
+        self.min_half_range = float(bins.step if min_half_range is None
                                     else min_half_range)
         self.cost = cost
         self.num_groups = 1 if cost == 'correlation' else int(num_groups)
@@ -310,7 +292,7 @@ class SelfBoostingStereo(BaseModule):
         self.detach_prev = bool(detach_prev)
         self.backend = backend
         self.log_eps = float(log_eps)
-        centers = depth_bin_centers(self.depth_bins, dtype=torch.float64)
+        centers = bins.centers(dtype=torch.float64)
         self.num_bins = len(centers)
         self.depth_min = float(centers[0])
         self.depth_max = float(centers[-1])

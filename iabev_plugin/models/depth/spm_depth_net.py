@@ -1,7 +1,7 @@
 """IA-BEV's Structural Priors Mining (SPM): category-specific depth decoders.
 
 A drop-in replacement for :class:`DepthNet` that also takes the frame's object
-pixel sets (:class:`~iabev_plugin.models.depth.object_pixels.ObjectPixels`,
+pixel sets (:class:`~iabev_plugin.structures.object_pixels.ObjectPixels`,
 docs/architecture.md "Object pixel sets")::
 
     x, mlp_input -> DepthNet trunk -> depth_feat f (B*N, C_mid, H, W), context
@@ -70,7 +70,7 @@ from mmengine.model import BaseModule, ModuleList
 
 from iabev_plugin.registry import MODELS
 from iabev_plugin.structures.classes import SPM_GROUPS
-from .object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 
 DECODER_MODES = ('category', 'parallel', 'shared')
 BOX_DIM = 2  # normalised (box h, box w)

@@ -8,6 +8,8 @@ from mmengine.model import BaseModel
 
 from iabev_plugin.registry import MODELS
 from iabev_plugin.structures import transform_boxes
+from iabev_plugin.structures.camera_geometry import (BatchCameraGeometry,
+                                                    FrameGeometry)
 from ..depth.camera_params import build_mlp_input
 
 ForwardResults = Dict[str, torch.Tensor]
@@ -92,32 +94,22 @@ class BEVDepth(BaseModel):
         feat = out[0] if isinstance(out, (list, tuple)) else out
         return dict(feat=feat, stereo_feat=None)
 
-    @staticmethod
-    def frame_geometry(geometry: Dict[str, torch.Tensor],
-                       frame: int) -> Dict[str, torch.Tensor]:
-        """Camera matrices of one frame, with ``cam2bev`` into T's BEV frame.
-
-        Returns cam2img, img_aug, cam2lidar (B, N, 4, 4), bda (B, 4, 4) and
-        cam2bev (B, N, 4, 4).
-        """
-        cam2lidar = geometry['cam2lidar'][:, frame]
-        to_key = cam2lidar if frame == 0 else \
-            geometry['prev2cur'][:, None] @ cam2lidar
-        return dict(cam2img=geometry['cam2img'][:, frame],
-                    img_aug=geometry['img_aug'][:, frame],
-                    cam2lidar=cam2lidar, bda=geometry['bda'],
-                    cam2bev=geometry['bda'][:, None] @ to_key)
-
     def frame_depth(self, frame: int, encoded: List[Dict[str, torch.Tensor]],
-                    geometry: Dict[str, torch.Tensor],
-                    geo: Dict[str, torch.Tensor], data_samples=None,
-                    img_hw: Optional[Tuple[int, int]] = None
+                    frame_geometry: FrameGeometry, data_samples=None
                     ) -> Dict[str, torch.Tensor]:
         """Depth net of one frame: ``depth_logits`` (B*N, D, h, w) and
         ``context`` (B*N, C, h, w).  Detectors with other depth components
-        override this hook (see :class:`IABEV`)."""
-        mlp_input = build_mlp_input(geo['cam2img'], geo['img_aug'],
-                                    geo['cam2lidar'], geo['bda'])
+        override this hook (see :class:`IABEV`).
+
+        Args:
+            frame: 0 = T, 1 = T-1.
+            encoded: per frame, :meth:`encode_image`'s output.
+            frame_geometry: the frame's matrices (``frame_geometry.batch`` is
+                the whole bundle, for components that need both frames).
+            data_samples: the batch's data samples.
+        """
+        g = frame_geometry
+        mlp_input = build_mlp_input(g.cam2img, g.img_aug, g.cam2lidar, g.bda)
         return self.depth_net(encoded[frame]['feat'], mlp_input)
 
     def _grad_context(self, frame: int):
@@ -127,7 +119,8 @@ class BEVDepth(BaseModel):
     def extract_feat(self, inputs: dict, data_samples=None
                      ) -> Tuple[List[torch.Tensor], Dict[str, torch.Tensor]]:
         """BEV features and the depth output of frame T."""
-        imgs, geometry = inputs['imgs'], inputs['geometry']
+        imgs = inputs['imgs']
+        geometry = BatchCameraGeometry.of(inputs['geometry'], imgs.shape[-2:])
         batch, num_frames_in, num_cams = imgs.shape[:3]
         if num_frames_in < self.num_frames:
             raise ValueError(f"inputs['imgs'] has {num_frames_in} frames, "
@@ -147,17 +140,15 @@ class BEVDepth(BaseModel):
             with self._grad_context(frame):
                 encoded.append(self.encode_image(imgs[:, frame].flatten(0, 1)))
         bevs, depth_out_t = [], None
-        img_hw = tuple(imgs.shape[-2:])
         for frame in range(self.num_frames):
-            geo = self.frame_geometry(geometry, frame)
+            geo = geometry.frame(frame)
             with self._grad_context(frame):
-                out = self.frame_depth(frame, encoded, geometry, geo,
-                                       data_samples, img_hw)
+                out = self.frame_depth(frame, encoded, geo, data_samples)
                 depth = out.get('depth')
                 if depth is None:
                     depth = out['depth_logits'].softmax(1)
-                bev = self.view_transformer(depth, out['context'], geo['cam2img'],
-                                            geo['img_aug'], geo['cam2bev'])
+                bev = self.view_transformer(depth, out['context'], geo.cam2img,
+                                            geo.img_aug, geo.cam2bev)
             bevs.append(bev)
             if frame == 0:
                 depth_out_t = out
@@ -214,7 +205,5 @@ class BEVDepth(BaseModel):
 
     def expected_depth(self, depth: torch.Tensor) -> torch.Tensor:
         """(B*N, D, h, w) distribution -> (B*N, h, w) expected depth in metres."""
-        from ..view_transformers import depth_bin_centers
-        centers = depth_bin_centers(self.view_transformer.depth_bins,
-                                    depth.device, depth.dtype)
+        centers = self.view_transformer.bins.centers(depth.device, depth.dtype)
         return (depth * centers.view(1, -1, 1, 1)).sum(1)

@@ -1,13 +1,14 @@
 """IA-BEV: BEVDepth with instance-aware depth (SPM + SBL)."""
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional
 
 import torch
 
 from iabev_plugin.registry import MODELS
 from ..depth.camera_params import build_mlp_input
-from ..depth.self_boosting_stereo import add_stereo_logits, stereo_geometry
+from iabev_plugin.structures.camera_geometry import FrameGeometry
+from ..depth.self_boosting_stereo import add_stereo_logits
 from .bevdepth import BEVDepth
 
 
@@ -59,15 +60,13 @@ class IABEV(BEVDepth):
         return super().extract_feat(inputs, data_samples)
 
     def frame_depth(self, frame: int, encoded: List[Dict[str, torch.Tensor]],
-                    geometry: Dict[str, torch.Tensor],
-                    geo: Dict[str, torch.Tensor], data_samples=None,
-                    img_hw: Optional[Tuple[int, int]] = None
+                    frame_geometry: FrameGeometry, data_samples=None
                     ) -> Dict[str, torch.Tensor]:
         """Objects of the frame -> SPM mono logits; for T, + SBL stereo."""
-        num_cams = geo['cam2img'].shape[1]
-        objects = self.instance_parser(data_samples, frame, num_cams, img_hw)
-        mlp_input = build_mlp_input(geo['cam2img'], geo['img_aug'],
-                                    geo['cam2lidar'], geo['bda'])
+        g = frame_geometry
+        objects = self.instance_parser(data_samples, frame, g.num_cams,
+                                       g.img_hw)
+        mlp_input = build_mlp_input(g.cam2img, g.img_aug, g.cam2lidar, g.bda)
         out = dict(self.depth_net(encoded[frame]['feat'], mlp_input, objects))
         out['objects'] = objects
         out['mono_logits'] = out['depth_logits']
@@ -78,7 +77,7 @@ class IABEV(BEVDepth):
                                  'return_stereo_feat=True)')
             stereo = self.stereo(encoded[0]['stereo_feat'],
                                  encoded[1]['stereo_feat'], objects=objects,
-                                 **stereo_geometry(geometry))
+                                 **g.batch.stereo_pair())
             out['stereo'] = stereo
             out['depth_logits'] = add_stereo_logits(
                 out['mono_logits'], stereo['stereo_logits'], objects)

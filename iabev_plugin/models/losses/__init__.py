@@ -1,12 +1,10 @@
 """Losses."""
 from .depth_loss import (DepthBCELoss, depth_bce_loss, depth_bin_targets,
-                         depth_bins_to_centers, depth_to_bin_index,
-                         downsample_depth_min, num_depth_bins)
+                         downsample_depth_min)
 from .instance_depth_loss import InstanceDepthLoss  # noqa: F401  (registers)
 from .gaussian_focal_loss import GaussianFocalLoss, gaussian_focal_loss
 from .l1_loss import L1Loss, weight_reduce_loss
 
 __all__ = ['DepthBCELoss', 'depth_bce_loss', 'depth_bin_targets',
-           'depth_bins_to_centers', 'depth_to_bin_index', 'downsample_depth_min',
-           'num_depth_bins', 'GaussianFocalLoss', 'gaussian_focal_loss',
+           'downsample_depth_min', 'GaussianFocalLoss', 'gaussian_focal_loss',
            'L1Loss', 'weight_reduce_loss']

@@ -19,42 +19,15 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from iabev_plugin.registry import MODELS
+from iabev_plugin.structures.depth_bins import (DEFAULT_DEPTH_BINS,
+                                                depth_bins_to_centers,
+                                                depth_to_bin_index,
+                                                num_depth_bins)
 
-DEFAULT_DEPTH_BINS = (2.0, 58.0, 0.5)
 # largest probability below 1 that float32 resolves well: keeps log(1 - p) and
 # its gradient finite when the softmax saturates
 PROB_EPS = 1e-7
-_BIN_COUNT_TOL = 1e-4
 _PRED_TYPES = ('logits', 'probs')
-
-
-def num_depth_bins(depth_bins: Sequence[float]) -> int:
-    """Number of bins D of ``[start, stop, step]`` (112 for the default)."""
-    if len(depth_bins) != 3:
-        raise ValueError(f'depth_bins: expected [start, stop, step], got '
-                         f'{list(depth_bins)}')
-    start, stop, step = (float(v) for v in depth_bins)
-    if step <= 0 or stop <= start:
-        raise ValueError(f'depth_bins: expected start < stop and step > 0, '
-                         f'got {list(depth_bins)}')
-    count = (stop - start) / step
-    if abs(count - round(count)) > _BIN_COUNT_TOL:
-        raise ValueError(f'depth_bins: (stop - start) / step = {count} is not '
-                         f'an integer for {list(depth_bins)}')
-    return int(round(count))
-
-
-def depth_bins_to_centers(depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
-                          device=None,
-                          dtype: torch.dtype = torch.float32) -> torch.Tensor:
-    """Centres ``start + (k + 0.5) step`` of the D bins, shape (D,).
-
-    The same values as ``view_transformers.frustum.depth_bin_centers`` (the
-    LSS lift); BEVDepth itself lifts at the lower edges ``start + k step``.
-    """
-    d = num_depth_bins(depth_bins)
-    start, _, step = (float(v) for v in depth_bins)
-    return start + step * (torch.arange(d, device=device, dtype=dtype) + 0.5)
 
 
 def downsample_depth_min(gt_depth: torch.Tensor, stride: int) -> torch.Tensor:
@@ -79,21 +52,6 @@ def downsample_depth_min(gt_depth: torch.Tensor, stride: int) -> torch.Tensor:
     depth = depth.view(m, h // stride, stride, w // stride, stride)
     depth = depth.amin(dim=(2, 4))
     return torch.where(torch.isinf(depth), torch.zeros_like(depth), depth)
-
-
-def depth_to_bin_index(depth: torch.Tensor,
-                       depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS
-                       ) -> Tuple[torch.Tensor, torch.Tensor]:
-    """Bin of every depth: (index int64 (...), valid bool (...)).
-
-    ``valid`` is ``start <= d < stop``; invalid entries get index 0.
-    """
-    d_count = num_depth_bins(depth_bins)
-    start, _, step = (float(v) for v in depth_bins)
-    index = torch.floor((depth.float() - start) / step)
-    valid = (depth > 0) & (index >= 0) & (index < d_count)
-    index = torch.where(valid, index, torch.zeros_like(index)).long()
-    return index, valid
 
 
 def depth_bin_targets(gt_depth: torch.Tensor,

@@ -1,6 +1,6 @@
 """IA-BEV's Instance-Aware Supervision (paper, "Structural Priors Mining").
 
-For every parsed object i (an :class:`~iabev_plugin.models.depth.ObjectPixels`
+For every parsed object i (an :class:`~iabev_plugin.structures.ObjectPixels`
 object of frame T) with pixels j:
 
 * prediction: ``D̂_i[j] = sum_k d[k] softmax(logits)[k]`` with the bin centres
@@ -29,25 +29,25 @@ gradients.
 """
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Dict, List, Optional, Sequence, Tuple, Union
+from typing import Dict, List, Optional, Sequence, Tuple, Union
 
 import torch
 from mmengine.model import BaseModule
 
 from iabev_plugin.registry import MODELS
-from .depth_loss import (DEFAULT_DEPTH_BINS, depth_bins_to_centers,
-                         depth_to_bin_index, downsample_depth_min,
-                         num_depth_bins)
-
-if TYPE_CHECKING:  # annotation only: losses must not import the depth package
-    from iabev_plugin.models.depth.object_pixels import ObjectPixels
+from iabev_plugin.structures.depth_bins import (DEFAULT_DEPTH_BINS,
+                                                depth_bins_to_centers,
+                                                depth_to_bin_index,
+                                                num_depth_bins)
+from iabev_plugin.structures.object_pixels import ObjectPixels
+from .depth_loss import downsample_depth_min
 
 # paper, "Implementation Details": lambda_3 (abs) and lambda_4 (rel)
 DEFAULT_ABS_WEIGHT = 0.5
 DEFAULT_REL_WEIGHT = 2.0
 
 
-def _flat_maps(objects: 'ObjectPixels', gt_depth: torch.Tensor,
+def _flat_maps(objects: ObjectPixels, gt_depth: torch.Tensor,
                gt_depth_box: torch.Tensor
                ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Validate and flatten (B, N, H, W) maps to (B*N, H, W)."""
@@ -68,7 +68,7 @@ def _flat_maps(objects: 'ObjectPixels', gt_depth: torch.Tensor,
     return maps[0], maps[1]
 
 
-def object_cell_depth(objects: 'ObjectPixels', gt_depth: torch.Tensor,
+def object_cell_depth(objects: ObjectPixels, gt_depth: torch.Tensor,
                       gt_depth_box: torch.Tensor, match_gt_box: bool = True
                       ) -> torch.Tensor:
     """GT depth ``D_gt`` of every object pixel (before the range check).
@@ -142,7 +142,7 @@ def max_vote_depth(depth: torch.Tensor, object_id: torch.Tensor,
     return target, votes.sum(dim=1)
 
 
-def instance_depth_loss(depth_logits: torch.Tensor, objects: 'ObjectPixels',
+def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
                         gt_depth: torch.Tensor, gt_depth_box: torch.Tensor,
                         depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
                         match_gt_box: bool = True
@@ -233,7 +233,7 @@ class InstanceDepthLoss(BaseModule):
         self.loss_rel_weight = float(loss_rel_weight)
         self.match_gt_box = bool(match_gt_box)
 
-    def forward(self, depth_logits: torch.Tensor, objects: 'ObjectPixels',
+    def forward(self, depth_logits: torch.Tensor, objects: ObjectPixels,
                 gt_depth: torch.Tensor,
                 gt_depth_box: torch.Tensor) -> Dict[str, torch.Tensor]:
         loss_abs, loss_rel = instance_depth_loss(

@@ -13,16 +13,6 @@ from typing import Sequence, Tuple
 
 import torch
 
-from ..losses.depth_loss import depth_bins_to_centers
-
-
-def depth_bin_centers(depth_bins: Sequence[float],
-                      device=None, dtype=torch.float32) -> torch.Tensor:
-    """Centres of the depth bins ``[start, stop, step]`` (bin k covers
-    ``[start + k*step, start + (k+1)*step)``), shape (D,).  The lift uses the
-    same centres as the depth losses (one definition, in ``depth_loss``)."""
-    return depth_bins_to_centers(depth_bins, device=device, dtype=dtype)
-
 
 def feature_pixel_centers(feat_hw: Tuple[int, int], stride: int,
                           device=None, dtype=torch.float32) -> torch.Tensor:

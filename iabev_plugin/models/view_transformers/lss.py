@@ -8,8 +8,8 @@ from mmengine.model import BaseModule
 
 from iabev_plugin.ops import bev_pool
 from iabev_plugin.registry import MODELS
-from .frustum import (depth_bin_centers, feature_pixel_centers, frustum_points,
-                      voxel_indices)
+from iabev_plugin.structures.depth_bins import DEFAULT_DEPTH_BINS, DepthBins
+from .frustum import feature_pixel_centers, frustum_points, voxel_indices
 
 
 @MODELS.register_module()
@@ -25,7 +25,7 @@ class LSSViewTransformer(BaseModule):
 
     def __init__(self,
                  bev: Dict[str, Sequence[float]],
-                 depth_bins: Sequence[float] = (2.0, 58.0, 0.5),
+                 depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
                  feat_stride: int = 16,
                  init_cfg: Optional[dict] = None) -> None:
         super().__init__(init_cfg=init_cfg)
@@ -35,14 +35,15 @@ class LSSViewTransformer(BaseModule):
                 raise ValueError(
                     f'LSSViewTransformer.bev[{axis!r}]: expected [min, max, '
                     f'cell], got {bev.get(axis)!r}')
-        self.depth_bins = tuple(depth_bins)
+        self.bins = DepthBins.of(depth_bins)
+        self.depth_bins = self.bins.as_tuple()
         self.feat_stride = int(feat_stride)
         self.num_x = int(round((self.bev['x'][1] - self.bev['x'][0]) / self.bev['x'][2]))
         self.num_y = int(round((self.bev['y'][1] - self.bev['y'][0]) / self.bev['y'][2]))
 
     @property
     def num_depth_bins(self) -> int:
-        return int(round((self.depth_bins[1] - self.depth_bins[0]) / self.depth_bins[2]))
+        return self.bins.count
 
     def voxel_index(self, feat_hw, cam2img: torch.Tensor, img_aug: torch.Tensor,
                     cam2bev: torch.Tensor) -> torch.Tensor:
@@ -50,7 +51,7 @@ class LSSViewTransformer(BaseModule):
         included (``b * Y * X + iy * X + ix``), -1 outside the grid."""
         device, dtype = cam2img.device, torch.float32
         pixels = feature_pixel_centers(feat_hw, self.feat_stride, device, dtype)
-        depths = depth_bin_centers(self.depth_bins, device, dtype)
+        depths = self.bins.centers(device, dtype)
         pts = frustum_points(pixels, depths, cam2img.float(), img_aug.float(),
                              cam2bev.float())
         idx = voxel_indices(pts, self.bev['x'], self.bev['y'], self.bev['z'])

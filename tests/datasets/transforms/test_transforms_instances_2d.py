@@ -156,12 +156,16 @@ def test_segmentor_instances_warped_and_matched(make_results, tmp_path,
     monkeypatch.setattr(mod, 'load_instances2d',
                         lambda *a, **k: calls.append(a) or real(*a, **k))
     t = LoadInstances2D(source='segmentor', file=path.name,
-                        data_root=str(tmp_path), score_thr=0.3)
+                        data_root=str(tmp_path))
     gt = LoadInstances2D(source='gt_projection')(
         prepared(make_results, seed=12))
     out = t(r)
     inst = out['instances_2d']
-    assert inst['labels'].tolist() == [0, 8]             # low score dropped
+    # every score is loaded: the InstanceParser is the one place that filters
+    low = inst['scores'] < 0.3
+    assert low.sum() == 1
+    inst = {k: v[~low] for k, v in inst.items()}
+    assert inst['labels'].tolist() == [0, 8]
     np.testing.assert_allclose(inst['scores'], [0.9, 0.8], atol=1e-6)
     assert inst['img_index'].tolist() == [0, 0]
     assert inst['gt_index'].tolist() == [0, -1]          # car matched, blob not

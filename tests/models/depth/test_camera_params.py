@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 import torch
 
-from iabev_plugin.models.depth import (MLP_INPUT_DIM, build_mlp_input,
-                                       mlp_input_from_geometry)
+from iabev_plugin.models.depth import MLP_INPUT_DIM, build_mlp_input
+from iabev_plugin.structures.camera_geometry import BatchCameraGeometry
 
 
 def _rot_z(a):
@@ -76,13 +76,16 @@ def test_from_geometry_bundle_picks_frame():
                     cam2lidar=stack(e0, e1),
                     bda=torch.tensor(_bda(1)[None], dtype=torch.float32),
                     prev2cur=torch.eye(4)[None])
+    bundle = BatchCameraGeometry(geometry)
     for frame, (k, a, e) in enumerate([(k0, a0, e0), (k1, a1, e1)]):
-        got = mlp_input_from_geometry(geometry, frame=frame)
+        g = bundle.frame(frame)
+        got = build_mlp_input(g.cam2img, g.img_aug, g.cam2lidar, g.bda)
         np.testing.assert_allclose(got[0, 0].numpy(),
                                    expected_vector(k, a, e, _bda(1)),
                                    rtol=1e-6, atol=1e-5)
     with pytest.raises(KeyError, match='bda'):
-        mlp_input_from_geometry({k: v for k, v in geometry.items() if k != 'bda'})
+        BatchCameraGeometry({k: v for k, v in geometry.items()
+                             if k != 'bda'}).frame(0)
 
 
 def test_shape_errors_name_the_tensor():

@@ -1,12 +1,13 @@
 """InstanceParser: hand-made masks (coverage threshold, small-object switch,
-overlap by score / by nearness, filters, groups, empty images), a brute-force
+overlap by score / by box bottom (no GT read), filters, groups, empty images), a brute-force
 loop on random masks, and real pipeline output on the synthetic world."""
 import numpy as np
 import pytest
 import torch
 from mmengine.structures import InstanceData
 
-from iabev_plugin.models.depth import InstanceParser, ObjectPixels
+from iabev_plugin.models.depth import InstanceParser
+from iabev_plugin.structures import ObjectPixels
 from iabev_plugin.registry import MODELS
 from iabev_plugin.structures.classes import class_to_group
 from iabev_plugin.structures.data_sample import CameraGeometry, Det3DDataSample
@@ -112,7 +113,7 @@ def test_overlap_by_score():
 
 
 def test_overlap_by_box_bottom_without_gt():
-    parser = InstanceParser(stride=8, overlap='nearest')
+    parser = InstanceParser(stride=8, overlap='box_bottom')
     obj = parser([make_sample([_A, _B], scores=[0.9, 0.5])], 0, 1, _HW)
     # B reaches lower in the image: nearer, it wins although less confident
     assert obj.num_objects == 1 and obj.box[0].tolist() == mask_box(_B)
@@ -145,31 +146,27 @@ def _with_gt(sample, centres, bda_shift=0.0, prev_shift=0.0):
     return sample
 
 
-def test_overlap_by_gt_distance():
-    parser = InstanceParser(stride=8, overlap='nearest')
-    # BEV-augmented centres -25 m off: A is 5 m away, B 20 m (un-augmented)
-    sample = _with_gt(make_sample([_A, _B], scores=[0.5, 0.9],
-                                  gt_index=[0, 1]),
-                      [[-20.0, 0, 0], [-5.0, 0, 0]], bda_shift=-25.0)
-    obj = parser([sample], 0, 1, _HW)
-    assert obj.num_objects == 1 and obj.gt_index.tolist() == [0]
-    # frame T-1: LiDAR(T-1) = LiDAR(T) - 24 m: A 19 m, B 4 m away -> B
-    sample.instances_2d.frame_index = torch.tensor([1, 1])
-    obj = parser([sample], 1, 1, _HW)
-    assert obj.gt_index.tolist() == [0]      # no prev shift yet: A nearer
-    sample = _with_gt(sample, [[-20.0, 0, 0], [-5.0, 0, 0]], bda_shift=-25.0,
-                      prev_shift=24.0)
-    obj = parser([sample], 1, 1, _HW)
-    assert obj.gt_index.tolist() == [1]
-    # one object of the image without GT: the image falls back to y2 (B)
-    sample = _with_gt(make_sample([_A, _B], scores=[0.5, 0.9],
-                                  gt_index=[0, -1]),
-                      [[-20.0, 0, 0], [-5.0, 0, 0]], bda_shift=-25.0)
-    obj = parser([sample], 0, 1, _HW)
-    assert obj.gt_index.tolist() == [-1]
-    with pytest.raises(ValueError, match='gt_index'):
-        parser([_with_gt(make_sample([_A], gt_index=[3]), [[1.0, 0, 0]])],
-               0, 1, _HW)
+def test_overlap_reads_no_ground_truth():
+    """The default rule reads only the instances: GT boxes that say A is the
+    nearer object (5 m against 20 m) change nothing, B (lower box bottom)
+    wins; the parser output is identical with GT, without GT, and with the GT
+    boxes reordered."""
+    parser = InstanceParser(stride=8)
+    assert parser.overlap == 'box_bottom'
+    plain = make_sample([_A, _B], scores=[0.5, 0.9], gt_index=[0, 1])
+    with_gt = _with_gt(make_sample([_A, _B], scores=[0.5, 0.9],
+                                   gt_index=[0, 1]),
+                       [[5.0, 0, 0], [20.0, 0, 0]])
+    swapped = _with_gt(make_sample([_A, _B], scores=[0.5, 0.9],
+                                   gt_index=[0, 1]),
+                       [[20.0, 0, 0], [5.0, 0, 0]])
+    outs = [parser([s], 0, 1, _HW) for s in (plain, with_gt, swapped)]
+    assert outs[0].box[0].tolist() == mask_box(_B)
+    for other in outs[1:]:
+        for name in ('pixel_index', 'object_id', 'image_index', 'label',
+                     'box', 'score'):
+            torch.testing.assert_close(getattr(other, name),
+                                       getattr(outs[0], name), rtol=0, atol=0)
 
 
 def test_fields_groups_filters_and_image_index():
@@ -305,7 +302,7 @@ def parse_by_loop(samples, frame, num_cams, hw, stride, thr, keep_best,
     return [objs[i] for i in kept], dense
 
 
-@pytest.mark.parametrize('overlap', ['score', 'nearest'])
+@pytest.mark.parametrize('overlap', ['score', 'box_bottom'])
 @pytest.mark.parametrize('keep_best', [True, False])
 def test_random_masks_match_loop(overlap, keep_best):
     rng = np.random.default_rng(7)

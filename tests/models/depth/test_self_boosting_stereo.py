@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
-from iabev_plugin.models.depth.object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 from iabev_plugin.models.depth.self_boosting_stereo import (
     SelfBoostingStereo, add_stereo_logits, hypotheses_to_bins,
-    scatter_object_pixels, stereo_geometry)
+    scatter_object_pixels)
+from iabev_plugin.structures.camera_geometry import BatchCameraGeometry
 from iabev_plugin.ops.sparse_conv import spconv_available
 from iabev_plugin.registry import MODELS
 
@@ -119,7 +120,7 @@ def _geometry():
     geometry = dict(cam2img=f([[k4] * n, [k4] * n])[None],
                     img_aug=f([[aug] * n, [aug] * n])[None],
                     cur2prev_cam=f(poses)[None])
-    return stereo_geometry(geometry)
+    return BatchCameraGeometry(geometry).stereo_pair()
 
 
 def _visible_mask(depths, margin=1.0):
@@ -458,5 +459,6 @@ def test_registry_and_bad_input():
     geo_bad = dict(geo, cur2prev_cam=geo['cur2prev_cam'][:, :1])
     with pytest.raises(ValueError, match='cur2prev_cam'):
         sbl(feat_cur, feat_prev, objects=objects, **geo_bad)
+    eye = torch.eye(4).expand(1, 2, 2, 4, 4)
     with pytest.raises(KeyError, match='cur2prev_cam'):
-        stereo_geometry(dict(cam2img=None, img_aug=None))
+        BatchCameraGeometry(dict(cam2img=eye, img_aug=eye)).stereo_pair()

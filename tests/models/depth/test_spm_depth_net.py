@@ -8,7 +8,7 @@ import torch
 import torch.nn.functional as F
 
 import iabev_plugin.models  # noqa: F401  (registers the models)
-from iabev_plugin.models.depth.object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 from iabev_plugin.registry import MODELS
 
 B, N, C_IN, MID, CTX, D, H, W, G = 1, 2, 6, 8, 3, 5, 5, 6, 3

@@ -8,10 +8,9 @@ import torch.nn.functional as F
 
 from iabev_plugin.models.depth import DepthNet
 from iabev_plugin.models.losses import (DepthBCELoss, depth_bce_loss,
-                                        depth_bin_targets, depth_bins_to_centers,
-                                        depth_to_bin_index, downsample_depth_min,
-                                        num_depth_bins)
+                                        depth_bin_targets, downsample_depth_min)
 from iabev_plugin.registry import MODELS
+from iabev_plugin.structures.depth_bins import num_depth_bins
 
 TINY_BINS = (2.0, 6.0, 1.0)  # 4 bins
 
@@ -56,21 +55,6 @@ def test_targets_equal_bevdepth_labels():
     ref = bevdepth_targets(gt, 16, (2.0, 58.0, 0.5))
     torch.testing.assert_close(target.permute(0, 2, 3, 1).reshape(-1, 112), ref)
     torch.testing.assert_close(valid.flatten(), ref.sum(1) > 0)
-
-
-def test_bin_edges():
-    depth = torch.tensor([0.0, 1.99, 2.0, 2.49, 2.5, 30.2, 57.99, 58.0, 100.0])
-    index, valid = depth_to_bin_index(depth, (2.0, 58.0, 0.5))
-    assert valid.tolist() == [False, False, True, True, True, True, True, False, False]
-    assert index[valid].tolist() == [0, 0, 1, 56, 111]
-
-
-def test_bins_and_centers():
-    centers = depth_bins_to_centers((2.0, 58.0, 0.5))
-    assert num_depth_bins((2.0, 58.0, 0.5)) == 112 and centers.shape == (112,)
-    assert centers[0].item() == 2.25 and centers[-1].item() == 57.75
-    with pytest.raises(ValueError, match='integer'):
-        num_depth_bins((2.0, 58.0, 0.3))
 
 
 def _numpy_loss(logits, gt, bins, ds):

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from iabev_plugin.models.depth.object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 from iabev_plugin.models.losses import InstanceDepthLoss
 from iabev_plugin.models.losses.instance_depth_loss import (
     instance_depth_loss, max_vote_depth, object_cell_depth)

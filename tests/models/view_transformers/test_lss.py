@@ -12,7 +12,8 @@ import torch
 
 from iabev_plugin.models.view_transformers import LSSViewTransformer
 from iabev_plugin.models.view_transformers.frustum import (
-    depth_bin_centers, feature_pixel_centers, frustum_points, voxel_indices)
+    feature_pixel_centers, frustum_points, voxel_indices)
+from iabev_plugin.structures.depth_bins import DepthBins
 from iabev_plugin.structures.geometry import bda_matrix, img_aug_matrix
 
 # A 1600x900-like pinhole camera scaled down to an original image of 96x176.
@@ -83,7 +84,7 @@ def test_feature_pixel_centers_are_cell_means():
     np.testing.assert_allclose(centers[0, :, 0].numpy(), u_ref)
     np.testing.assert_allclose(centers[:, 0, 1].numpy(), v_ref)
     np.testing.assert_allclose(
-        depth_bin_centers([2.0, 58.0, 4.0]).numpy(), 4.0 + 4.0 * np.arange(14))
+        DepthBins.of([2.0, 58.0, 4.0]).centers().numpy(), 4.0 + 4.0 * np.arange(14))
 
 
 def test_frustum_points_project_back_to_their_pixel_and_depth(rig):
@@ -91,7 +92,7 @@ def test_frustum_points_project_back_to_their_pixel_and_depth(rig):
     centre at its bin-centre depth (all cells, all bins, both cameras)."""
     h, w = FINAL_HW[0] // STRIDE, FINAL_HW[1] // STRIDE
     pixels = feature_pixel_centers((h, w), STRIDE, dtype=torch.float64)
-    depths = depth_bin_centers([2.0, 58.0, 4.0], dtype=torch.float64)
+    depths = DepthBins.of([2.0, 58.0, 4.0]).centers(dtype=torch.float64)
     pts = frustum_points(pixels, depths, _t(rig['cam2img']), _t(rig['img_aug']),
                          _t(rig['cam2bev'])).numpy()
     assert pts.shape == (2, len(depths), h, w, 3)
@@ -114,7 +115,7 @@ def test_known_point_is_recovered_by_its_frustum_cell(rig):
     depth_bins = [2.0, 58.0, 4.0]
     h, w = FINAL_HW[0] // STRIDE, FINAL_HW[1] // STRIDE
     pixels = feature_pixel_centers((h, w), STRIDE, dtype=torch.float64)
-    depths = depth_bin_centers(depth_bins, dtype=torch.float64)
+    depths = DepthBins.of(depth_bins).centers(dtype=torch.float64)
     pts = frustum_points(pixels, depths, _t(rig['cam2img']), _t(rig['img_aug']),
                          _t(rig['cam2bev'])).numpy()
     rng = np.random.default_rng(0)

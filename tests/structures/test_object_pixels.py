@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from iabev_plugin.models.depth.object_pixels import ObjectPixels
+from iabev_plugin.structures.object_pixels import ObjectPixels
 
 
 def random_objects(num_images=3, feat_hw=(4, 6), stride=8, num_objects=5,
