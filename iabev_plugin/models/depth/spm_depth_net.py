@@ -214,6 +214,30 @@ class StructuralPriorsDepthNet(BaseModule):
                                      use_box_embedding,
                                      zero_init_last=residual)
                 for _ in range(num_groups))
+        self._register_load_state_dict_pre_hook(self._plain_depth_net_keys)
+
+    def _plain_depth_net_keys(self, state_dict: dict, prefix: str, *args
+                              ) -> None:
+        """Load a plain :class:`DepthNet`'s weights into the shared one.
+
+        A BEVDepth checkpoint stores the depth net as ``depth_net.<key>``;
+        here it is ``depth_net.depth_net.<key>``.  Keys of the wrapped net
+        found one level up (and not already present at their own place) are
+        moved down, so ``load_from`` a BEVDepth checkpoint gives IA-BEV
+        BEVDepth's depth net exactly; with the zero-initialised residual
+        decoders SPM then predicts what BEVDepth predicts.
+        """
+        inner = prefix + 'depth_net.'
+        own = {n.split('.', 1)[0] for n, _ in self.named_children()} | \
+            {n for n, _ in self.named_parameters(recurse=False)} | \
+            {n for n, _ in self.named_buffers(recurse=False)}
+        wanted = set(self.depth_net.state_dict())
+        for key in [k for k in state_dict if k.startswith(prefix)]:
+            rest = key[len(prefix):]
+            if rest.split('.', 1)[0] in own or rest not in wanted or \
+                    inner + rest in state_dict:
+                continue
+            state_dict[inner + rest] = state_dict.pop(key)
 
     # DepthNet's attributes, so that callers can treat both alike
     @property

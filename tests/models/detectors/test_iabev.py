@@ -516,3 +516,101 @@ def test_bfloat16_autocast_step_matches_float32(model, samples):
         assert grad is not None and torch.isfinite(grad).all(), name
     for g, dec in enumerate(net.depth_net.decoders):
         assert torch.isfinite(dec.conv.weight.grad).all(), g
+
+
+# ------------------------------------------------------- no GT at inference --
+def _predict(model, data):
+    model.eval()
+    with torch.no_grad():
+        out = model(**copy.deepcopy(data), mode='predict')
+    return [(s.pred_instances_3d.bboxes_3d, s.pred_instances_3d.scores_3d,
+             s.pred_instances_3d.labels_3d, s.pred_depth) for s in out]
+
+
+def _strip_gt(data):
+    data = copy.deepcopy(data)
+    for s in data['data_samples']:
+        for key in ('gt_instances_3d', 'gt_depth', 'gt_depth_box'):
+            if hasattr(s, key):
+                delattr(s, key)
+        if 'gt_index' in s.instances_2d:
+            del s.instances_2d.gt_index
+    return data
+
+
+def _reorder_gt(data):
+    data = copy.deepcopy(data)
+    for s in data['data_samples']:
+        gt = s.gt_instances_3d
+        perm = torch.randperm(len(gt), generator=torch.Generator().manual_seed(3))
+        inverse = torch.empty_like(perm)
+        inverse[perm] = torch.arange(len(perm))
+        s.gt_instances_3d = gt[perm]
+        gi = s.instances_2d.gt_index
+        s.instances_2d.gt_index = torch.where(gi >= 0, inverse[gi.clamp(min=0)], gi)
+    return data
+
+
+def test_predictions_read_no_ground_truth(model, samples):
+    """Boxes and depth are bit-identical with the GT fields removed or the GT
+    boxes reordered, on a batch whose instances are GT-matched (the GT
+    projections: every instance has a GT box)."""
+    data = _preprocess(model, samples['gt_projection'], False)
+    inst = [s.instances_2d for s in data['data_samples']]
+    assert all(len(i) and bool((i.gt_index[i.frame_index == 0] >= 0).all())
+               for i in inst)
+    ref = _predict(model, data)
+    assert sum(len(r[0]) for r in ref) > 0
+    for variant in (_strip_gt(data), _reorder_gt(data)):
+        for got, want in zip(_predict(model, variant), ref):
+            for g, w in zip(got, want):
+                assert torch.equal(g, w)
+
+
+# ---------------------------------------------- fine-tuning from BEVDepth ---
+def test_bevdepth_checkpoint_loads_into_iabev_exactly(tiny_cfg, samples, scope,
+                                                      tmp_path):
+    """IA-BEV built from a BEVDepth checkpoint (``load_from``) predicts exactly
+    what BEVDepth predicts while SBL is off: every BEVDepth weight lands in
+    its place (the shared depth net under SPM included), the only keys left
+    at initialisation are the zero-initialised SPM decoders."""
+    from mmengine.runner import load_checkpoint
+    base = Config.fromfile(str(REPO / 'configs' / 'tests'
+                               / 'bevdepth_tiny_synthetic.py'))
+    bevdepth = _build(base.model)
+    # some training so that no weight is at its initial value by chance
+    bevdepth.train()
+    optim = torch.optim.SGD(bevdepth.parameters(), lr=1e-2)
+    data = _preprocess(bevdepth, samples['segmentor'], True)
+    for _ in range(2):
+        optim.zero_grad()
+        sum(v for k, v in bevdepth(**copy.deepcopy(data), mode='loss').items()
+            if 'loss' in k).backward()
+        optim.step()
+    ckpt = tmp_path / 'bevdepth.pth'
+    torch.save(dict(state_dict=bevdepth.state_dict(), meta={}), ckpt)
+
+    cfg = copy.deepcopy(tiny_cfg.model)
+    cfg.stereo = None
+    cfg.img_neck = copy.deepcopy(base.model.img_neck)
+    torch.manual_seed(1)
+    iabev = MODELS.build(cfg)
+    iabev.init_weights()
+    missing = []
+    load_checkpoint(iabev, str(ckpt), map_location='cpu', strict=False,
+                    logger='silent')
+    result = iabev.load_state_dict(torch.load(ckpt)['state_dict'], strict=False)
+    missing, unexpected = result.missing_keys, result.unexpected_keys
+    assert unexpected == []
+    assert missing and all(k.startswith('depth_net.decoders.') for k in missing)
+    for key, value in bevdepth.state_dict().items():
+        target = key if key in iabev.state_dict() else \
+            key.replace('depth_net.', 'depth_net.depth_net.', 1)
+        assert torch.equal(iabev.state_dict()[target], value), key
+
+    data = _preprocess(bevdepth, samples['segmentor'], False)
+    got, want = _predict(iabev, data), _predict(bevdepth, data)
+    assert sum(len(w[0]) for w in want) > 0
+    for g_sample, w_sample in zip(got, want):
+        for g, w in zip(g_sample, w_sample):
+            torch.testing.assert_close(g, w, rtol=0, atol=0)
