@@ -58,12 +58,18 @@ from iabev_plugin.structures.depth_bins import DEFAULT_DEPTH_BINS, DepthBins
 from iabev_plugin.structures.object_pixels import ObjectPixels
 
 __all__ = ['SelfBoostingStereo', 'SparseMatcher', 'add_stereo_logits',
+           'fuse_stereo',
            'scatter_object_pixels', 'hypotheses_to_bins']
 
 COSTS = ('group_correlation', 'correlation', 'concat')
 SCORES = ('conv', 'correlation')
 BACKENDS = ('torch', 'spconv', 'dense')
 MAX_ROUNDS = 3
+# units of ``sigma_thr`` (docs/readings.md, "sigma_t against hypothesis spacing")
+SIGMA_UNITS = ('metre', 'step')
+# readings of "summing up the predicted monocular and stereo depths"
+# (docs/readings.md, "Fusion")
+FUSIONS = ('product', 'prob_sum', 'logit_sum')
 # Cell coordinate that samples zeros (far outside any map): hypotheses that
 # land behind the T-1 camera.
 _OUTSIDE_CELL = -1e6
@@ -102,6 +108,43 @@ def add_stereo_logits(mono_logits: Tensor, stereo_logits: Tensor,
         raise ValueError(f'add_stereo_logits: mono_logits expected '
                          f'{expected}, got {tuple(mono_logits.shape)}')
     return mono_logits + scatter_object_pixels(stereo_logits, objects)
+
+
+def fuse_stereo(mono_logits: Tensor, stereo: Dict[str, Tensor],
+                objects: ObjectPixels, fusion: str = 'product') -> Tensor:
+    """Final depth logits (num_images, D, H, W) from the mono logits and
+    SBL's output at the object pixels; background pixels keep the mono
+    logits.  Readings of the paper's "summing up the predicted monocular and
+    stereo depths" (``docs/readings.md``):
+
+    * ``'product'``: ``mono + log(stereo_prob + log_eps)``, a product of
+      experts (softmax of the sum = softmax(mono) * stereo, renormalised);
+      bins outside the stereo range lose ~log(1/log_eps) nats.
+    * ``'prob_sum'``: the sum of the two distributions, renormalised,
+      ``log((softmax(mono) + stereo_prob) / 2)``: a mixture; a GT bin outside
+      the stereo range keeps at least half of the mono mass.
+    * ``'logit_sum'``: ``mono + stereo_prob``, the stereo scores added to the
+      logits as BEVStereo adds its stereo term (a bounded, <= 1 nat, boost).
+    """
+    if fusion not in FUSIONS:
+        raise ValueError(f'stereo fusion: expected one of {FUSIONS}, got '
+                         f'{fusion!r}')
+    if fusion == 'product':
+        return add_stereo_logits(mono_logits, stereo['stereo_logits'], objects)
+    if fusion == 'logit_sum':
+        return add_stereo_logits(mono_logits, stereo['stereo_prob'], objects)
+    expected = (objects.num_images, stereo['stereo_prob'].shape[1]) + \
+        objects.feat_hw
+    if tuple(mono_logits.shape) != expected:
+        raise ValueError(f'fuse_stereo: mono_logits expected {expected}, got '
+                         f'{tuple(mono_logits.shape)}')
+    cell = objects.pixel_index % (objects.feat_hw[0] * objects.feat_hw[1])
+    flat = mono_logits.flatten(2)                          # (M, D, H*W)
+    mono_at = flat[objects.pixel_image(), :, cell]         # (P, D)
+    mixed = 0.5 * (mono_at.float().softmax(1) + stereo['stereo_prob'].float())
+    fused = torch.log(mixed.clamp_min(torch.finfo(mixed.dtype).tiny))
+    delta = (fused.to(mono_logits.dtype) - mono_at)
+    return mono_logits + scatter_object_pixels(delta, objects)
 
 
 def hypotheses_to_bins(prob: Tensor, lo: Tensor, hi: Tensor,
@@ -221,6 +264,11 @@ class SelfBoostingStereo(BaseModule):
             baseline, equal to the sparse result when the object pixels cover
             every pixel).
         log_eps: ``stereo_logits = log(stereo_prob + log_eps)``.
+        sigma_unit: ``'metre'`` (the paper's sigma_t = 1 m as printed) or
+            ``'step'``: a pixel is settled when sigma < ``sigma_thr`` times
+            its round's hypothesis spacing (round 0's spacing is ~5 m for 12
+            hypotheses over 2-58 m, where a 1 m threshold needs ~96 % of the
+            mass on one hypothesis).
         init_cfg: mmengine init config.
     """
 
@@ -244,6 +292,7 @@ class SelfBoostingStereo(BaseModule):
                  detach_prev: bool = False,
                  backend: str = 'torch',
                  log_eps: float = 1e-4,
+                 sigma_unit: str = 'metre',
                  init_cfg: Optional[dict] = None):
         super().__init__(init_cfg=init_cfg)
         bins = DepthBins.of(depth_bins)
@@ -292,6 +341,10 @@ class SelfBoostingStereo(BaseModule):
         self.detach_prev = bool(detach_prev)
         self.backend = backend
         self.log_eps = float(log_eps)
+        if sigma_unit not in SIGMA_UNITS:
+            raise ValueError(f'SelfBoostingStereo.sigma_unit: expected one of '
+                             f'{SIGMA_UNITS}, got {sigma_unit!r}')
+        self.sigma_unit = sigma_unit
         centers = bins.centers(dtype=torch.float64)
         self.num_bins = len(centers)
         self.depth_min = float(centers[0])
@@ -464,7 +517,10 @@ class SelfBoostingStereo(BaseModule):
             prob = logits.softmax(1)
             with torch.no_grad():
                 mu, sigma = self._moments(prob.detach(), hyps)
-                filtered = sigma < self.sigma_thr
+                thr = self.sigma_thr
+                if self.sigma_unit == 'step':
+                    thr = self.sigma_thr * (hi - lo) / (num_l - 1)
+                filtered = sigma < thr
                 last = r == self.rounds - 1
                 done = torch.ones_like(filtered) if last else filtered
                 done_idx = done.nonzero().squeeze(1)

@@ -8,7 +8,7 @@ import torch
 from iabev_plugin.registry import MODELS
 from ..depth.camera_params import build_mlp_input
 from iabev_plugin.structures.camera_geometry import FrameGeometry
-from ..depth.self_boosting_stereo import add_stereo_logits
+from ..depth.self_boosting_stereo import FUSIONS, fuse_stereo
 from .bevdepth import BEVDepth
 
 
@@ -36,12 +36,20 @@ class IABEV(BEVDepth):
         stereo: optional :class:`SelfBoostingStereo` config; needs the image
             neck to return ``dict(img_feat=..., stereo_feat=...)``.
         instance_depth_loss: optional :class:`InstanceDepthLoss` config.
+        stereo_fusion: how the mono and stereo depths are "summed"
+            (:func:`fuse_stereo`: ``'product'``, ``'prob_sum'`` or
+            ``'logit_sum'``; ``docs/readings.md``).
         **kwargs: :class:`BEVDepth` arguments.
     """
 
     def __init__(self, instance_parser: dict, stereo: Optional[dict] = None,
-                 instance_depth_loss: Optional[dict] = None, **kwargs) -> None:
+                 instance_depth_loss: Optional[dict] = None,
+                 stereo_fusion: str = 'product', **kwargs) -> None:
         super().__init__(**kwargs)
+        if stereo_fusion not in FUSIONS:
+            raise ValueError(f'IABEV.stereo_fusion: expected one of {FUSIONS}, '
+                             f'got {stereo_fusion!r}')
+        self.stereo_fusion = stereo_fusion
         self.instance_parser = MODELS.build(instance_parser)
         if self.instance_parser.stride != self.view_transformer.feat_stride:
             raise ValueError(
@@ -79,8 +87,8 @@ class IABEV(BEVDepth):
                                  encoded[1]['stereo_feat'], objects=objects,
                                  **g.batch.stereo_pair())
             out['stereo'] = stereo
-            out['depth_logits'] = add_stereo_logits(
-                out['mono_logits'], stereo['stereo_logits'], objects)
+            out['depth_logits'] = fuse_stereo(out['mono_logits'], stereo,
+                                              objects, self.stereo_fusion)
         return out
 
     def loss(self, inputs: dict, data_samples) -> Dict[str, torch.Tensor]:

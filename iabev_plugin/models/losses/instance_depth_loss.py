@@ -45,6 +45,9 @@ from .depth_loss import downsample_depth_min
 # paper, "Implementation Details": lambda_3 (abs) and lambda_4 (rel)
 DEFAULT_ABS_WEIGHT = 0.5
 DEFAULT_REL_WEIGHT = 2.0
+# readings of L_rel and of the loss unit (docs/readings.md)
+REL_READINGS = ('as_printed', 'instance_offset')
+UNITS = ('metre', 'bin')
 
 
 def _flat_maps(objects: ObjectPixels, gt_depth: torch.Tensor,
@@ -145,7 +148,9 @@ def max_vote_depth(depth: torch.Tensor, object_id: torch.Tensor,
 def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
                         gt_depth: torch.Tensor, gt_depth_box: torch.Tensor,
                         depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
-                        match_gt_box: bool = True
+                        match_gt_box: bool = True,
+                        rel_reading: str = 'as_printed',
+                        unit: str = 'metre'
                         ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Unweighted ``(L_abs, L_rel)`` (module docstring).
 
@@ -156,6 +161,14 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
         gt_depth_box: same shape, int64 GT box index, -1 none.
         depth_bins: ``[start, stop, step]``; D must match.
         match_gt_box: see :func:`object_cell_depth`.
+        rel_reading: ``'as_printed'``, the paper's formula
+            ``((d_gt_i - D̂_j) - (d_gt_i - D_gt_j))^2``, which reduces to the
+            per-pixel ``(D_gt_j - D̂_j)^2``; or ``'instance_offset'``,
+            ``((d̂_i - D̂_j) - (d_gt_i - D_gt_j))^2`` with ``d̂_i`` the mean
+            predicted depth of object i's supervised pixels: depths relative
+            to the instance (``docs/readings.md``, "L_rel").
+        unit: ``'metre'`` (squared metres) or ``'bin'`` (squared depth-bin
+            steps: every depth divided by the bin step).
 
     Returns:
         Two scalars of dtype ``promote(depth_logits.dtype, float32)``.
@@ -171,6 +184,12 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
     if d != num_depth_bins(depth_bins):
         raise ValueError(f'depth_logits: {d} bins, but depth_bins '
                          f'{list(depth_bins)} give {num_depth_bins(depth_bins)}')
+    if rel_reading not in REL_READINGS:
+        raise ValueError(f'instance_depth_loss.rel_reading: expected one of '
+                         f'{REL_READINGS}, got {rel_reading!r}')
+    if unit not in UNITS:
+        raise ValueError(f'instance_depth_loss.unit: expected one of {UNITS}, '
+                         f'got {unit!r}')
     dtype = torch.promote_types(depth_logits.dtype, torch.float32)
     with torch.autocast(device_type=depth_logits.device.type, enabled=False):
         with torch.no_grad():
@@ -187,10 +206,22 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
                                         dtype=dtype)
         pred = prob @ centers                                          # D̂ (P,)
         d_gt = target[objects.object_id]
+        if unit == 'bin':
+            step = float(depth_bins[2])
+            pred, gt, d_gt = pred / step, gt / step, d_gt / step
         zero = torch.zeros_like(pred)
-        abs_term = torch.where(valid, (d_gt - pred) ** 2, zero)
-        rel_term = torch.where(valid, ((d_gt - pred) - (d_gt - gt)) ** 2, zero)
         denom = count.clamp(min=1).to(dtype)
+        abs_term = torch.where(valid, (d_gt - pred) ** 2, zero)
+        if rel_reading == 'as_printed':
+            rel_term = torch.where(valid, ((d_gt - pred) - (d_gt - gt)) ** 2,
+                                   zero)
+        else:
+            inst_pred = torch.zeros(objects.num_objects, dtype=dtype,
+                                    device=pred.device).index_add(
+                0, objects.object_id, torch.where(valid, pred, zero)) / denom
+            rel_term = torch.where(
+                valid, ((inst_pred[objects.object_id] - pred)
+                        - (d_gt - gt)) ** 2, zero)
         used = (count > 0).to(dtype)                                  # O'
         num_used = used.sum().clamp(min=1)
         losses = []
@@ -213,6 +244,9 @@ class InstanceDepthLoss(BaseModule):
         match_gt_box: an object matched to a GT box (``gt_index >= 0``) only
             takes LiDAR points of that box; unmatched objects take points of
             any GT box.
+        rel_reading: ``'as_printed'`` or ``'instance_offset'``
+            (:func:`instance_depth_loss`).
+        unit: ``'metre'`` or ``'bin'`` (:func:`instance_depth_loss`).
         init_cfg: mmengine init config (no weights).
 
     ``forward(depth_logits (B*N, D, H, W), objects, gt_depth (B*N, H*s, W*s),
@@ -225,6 +259,8 @@ class InstanceDepthLoss(BaseModule):
                  loss_abs_weight: float = DEFAULT_ABS_WEIGHT,
                  loss_rel_weight: float = DEFAULT_REL_WEIGHT,
                  match_gt_box: bool = True,
+                 rel_reading: str = 'as_printed',
+                 unit: str = 'metre',
                  init_cfg: Optional[Union[dict, List[dict]]] = None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.depth_bins = tuple(float(v) for v in depth_bins)
@@ -232,17 +268,24 @@ class InstanceDepthLoss(BaseModule):
         self.loss_abs_weight = float(loss_abs_weight)
         self.loss_rel_weight = float(loss_rel_weight)
         self.match_gt_box = bool(match_gt_box)
+        if rel_reading not in REL_READINGS or unit not in UNITS:
+            raise ValueError(f'InstanceDepthLoss: rel_reading must be one of '
+                             f'{REL_READINGS} and unit one of {UNITS}, got '
+                             f'{rel_reading!r} and {unit!r}')
+        self.rel_reading = rel_reading
+        self.unit = unit
 
     def forward(self, depth_logits: torch.Tensor, objects: ObjectPixels,
                 gt_depth: torch.Tensor,
                 gt_depth_box: torch.Tensor) -> Dict[str, torch.Tensor]:
         loss_abs, loss_rel = instance_depth_loss(
             depth_logits, objects, gt_depth, gt_depth_box, self.depth_bins,
-            self.match_gt_box)
+            self.match_gt_box, self.rel_reading, self.unit)
         return dict(loss_abs=self.loss_abs_weight * loss_abs,
                     loss_rel=self.loss_rel_weight * loss_rel)
 
     def extra_repr(self) -> str:
         return (f'depth_bins={self.depth_bins}, loss_abs_weight='
                 f'{self.loss_abs_weight}, loss_rel_weight='
-                f'{self.loss_rel_weight}, match_gt_box={self.match_gt_box}')
+                f'{self.loss_rel_weight}, match_gt_box={self.match_gt_box}, '
+                f'rel_reading={self.rel_reading!r}, unit={self.unit!r}')

@@ -462,3 +462,51 @@ def test_registry_and_bad_input():
     eye = torch.eye(4).expand(1, 2, 2, 4, 4)
     with pytest.raises(KeyError, match='cur2prev_cam'):
         BatchCameraGeometry(dict(cam2img=eye, img_aug=eye)).stereo_pair()
+
+
+def test_sigma_threshold_in_hypothesis_steps():
+    """``sigma_unit='step'``: settled where sigma < sigma_thr x the round's
+    hypothesis spacing (round 0: (last - first bin centre) / (L0 - 1))."""
+    depths = [HYPS0[2] - 0.1, 0.5 * (HYPS0[1] + HYPS0[2])]
+    feat_cur, feat_prev = _render(depths, seed=7)
+    objects = _objects(_visible_mask(depths))
+    out = {}
+    for unit in ('metre', 'step'):
+        out[unit] = _correlation_sbl(rounds=2, sigma_thr=1.0, sigma_unit=unit)(
+            feat_cur, feat_prev, objects=objects, **_geometry())
+    r0m, r0s = out['metre']['record'][0], out['step']['record'][0]
+    torch.testing.assert_close(r0s['sigma'], r0m['sigma'])
+    spacing = r0s['hypotheses'][:, 1] - r0s['hypotheses'][:, 0]
+    assert torch.equal(r0s['filtered'], r0s['sigma'] < spacing)
+    assert float(spacing.min()) > 4.0          # ~5 m steps in round 0
+    # the step unit settles strictly more pixels here
+    assert int(r0s['filtered'].sum()) > int(r0m['filtered'].sum())
+    with pytest.raises(ValueError, match='sigma_unit'):
+        SelfBoostingStereo(in_channels=8, sigma_unit='bins')
+
+
+def test_fusion_readings():
+    from iabev_plugin.models.depth.self_boosting_stereo import fuse_stereo
+    g = torch.Generator().manual_seed(0)
+    mask = torch.rand(2, 12, 20, generator=g) < 0.3
+    objects = _objects(mask)
+    d = 14
+    mono = torch.randn(2, d, 12, 20, generator=g)
+    prob = torch.rand(objects.num_pixels, d, generator=g)
+    prob = prob / prob.sum(1, keepdim=True)
+    stereo = dict(stereo_prob=prob, stereo_logits=torch.log(prob + 1e-4))
+    cell = objects.pixel_index % (12 * 20)
+    img = objects.pixel_image()
+    bg = ~mask.view(2, 1, 12, 20).expand(2, d, 12, 20)
+    mono_p = mono.flatten(2)[img, :, cell]
+    expected = dict(
+        product=(mono_p + torch.log(prob + 1e-4)).softmax(1),
+        prob_sum=0.5 * (mono_p.softmax(1) + prob),
+        logit_sum=(mono_p + prob).softmax(1))
+    for fusion, want in expected.items():
+        fused = fuse_stereo(mono, stereo, objects, fusion)
+        assert torch.equal(fused[bg], mono[bg])          # background: mono
+        got = fused.flatten(2)[img, :, cell].softmax(1)
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-6)
+    with pytest.raises(ValueError, match='fusion'):
+        fuse_stereo(mono, stereo, objects, 'max')

@@ -62,7 +62,8 @@ def random_case(seed, m=3, h=4, w=5, stride=4, num_obj=7):
     return make_objects(owner, gt_index, stride), logits, depth, box
 
 
-def loss_by_loop(logits, objects, depth, box, bins, match_gt_box):
+def loss_by_loop(logits, objects, depth, box, bins, match_gt_box,
+                 rel_reading='as_printed', unit='metre'):
     """The paper's equations, object by object, pixel by pixel (float64)."""
     start, stop, step = bins
     d = logits.shape[1]
@@ -96,8 +97,11 @@ def loss_by_loop(logits, objects, depth, box, bins, match_gt_box):
         d_gt = np.mean([v for v in gts
                         if int(math.floor((v - start) / step)) == best])
         gts, preds = np.array(gts), np.array(preds)
+        if unit == 'bin':
+            gts, preds, d_gt = gts / step, preds / step, d_gt / step
         abs_terms.append(np.mean((d_gt - preds) ** 2))
-        rel_terms.append(np.mean(((d_gt - preds) - (d_gt - gts)) ** 2))
+        ref = d_gt if rel_reading == 'as_printed' else preds.mean()
+        rel_terms.append(np.mean(((ref - preds) - (d_gt - gts)) ** 2))
     if not abs_terms:
         return 0.0, 0.0, 0
     return float(np.mean(abs_terms)), float(np.mean(rel_terms)), len(abs_terms)
@@ -266,3 +270,36 @@ def test_bad_shapes_raise():
         loss(logits, objects, depth[:, :8], box)
     with pytest.raises(ValueError, match='gt_depth_box'):
         loss(logits, objects, depth, box.float())
+
+
+@pytest.mark.parametrize('rel_reading', ['as_printed', 'instance_offset'])
+@pytest.mark.parametrize('unit', ['metre', 'bin'])
+def test_readings_equal_per_object_loop(rel_reading, unit):
+    objects, logits, depth, box = random_case(4)
+    loss = InstanceDepthLoss(BINS, rel_reading=rel_reading, unit=unit)
+    got = loss(logits, objects, depth, box)
+    ref_abs, ref_rel, _ = loss_by_loop(logits, objects, depth, box, BINS, True,
+                                       rel_reading, unit)
+    assert got['loss_abs'].item() == pytest.approx(0.5 * ref_abs, rel=1e-5)
+    assert got['loss_rel'].item() == pytest.approx(2.0 * ref_rel, rel=1e-5)
+
+
+def test_as_printed_rel_is_a_per_pixel_error_and_offset_ignores_a_shift():
+    """As printed, L_rel reduces to (D_gt - D̂)^2: a constant shift of the
+    whole object costs it; the instance-offset reading is shift-invariant."""
+    objects, logits, depth, box = random_case(5)
+    # depths inside [10, 40) m so that a 4 m shift (8 bins) keeps every point
+    # in range and in the same vote pattern
+    depth = torch.where(depth > 0, 10.0 + depth % 30.0, depth)
+    shifted = torch.where(depth > 0, depth + 4.0, depth)
+    for reading, invariant in (('as_printed', False), ('instance_offset', True)):
+        loss = InstanceDepthLoss(BINS, rel_reading=reading,
+                                 loss_abs_weight=1.0, loss_rel_weight=1.0)
+        a = loss(logits, objects, depth, box)['loss_rel'].item()
+        b = loss(logits, objects, shifted, box)['loss_rel'].item()
+        if invariant:
+            assert b == pytest.approx(a, rel=1e-4, abs=1e-6)
+        else:
+            assert abs(b - a) > 1.0
+    with pytest.raises(ValueError, match='rel_reading'):
+        InstanceDepthLoss(BINS, rel_reading='relative')
