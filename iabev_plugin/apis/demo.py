@@ -147,6 +147,15 @@ def _precision_of(runner) -> Optional[Dict[str, Any]]:
     return choice.as_dict() if choice is not None else None
 
 
+def _grad_diagnostics_of(runner) -> Dict[str, Any]:
+    from iabev_plugin.engine.diagnostics import (GradientDiagnosticsHook,
+                                                 summarize)
+    for hook in runner.hooks:
+        if isinstance(hook, GradientDiagnosticsHook):
+            return summarize(hook.history)
+    return {}
+
+
 def train_and_evaluate(config: str, work_dir: str, data_root: str,
                        cfg_options: Optional[Dict[str, Any]] = None
                        ) -> Dict[str, Any]:
@@ -158,6 +167,10 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
     set_data_root(cfg, cfg.get('data_root', data_root), data_root)
     # Evaluate once, after training (the test pass below), not twice.
     cfg.train_cfg.val_interval = cfg.train_cfg.max_iters + 1
+    # which loss drives which module group (one extra forward / backward per
+    # loss term every 200 iterations; training itself is unchanged)
+    cfg.custom_hooks = list(cfg.get('custom_hooks', [])) + [
+        dict(type='iabev.GradientDiagnosticsHook', interval=200)]
     runner = build_runner(cfg)
     runner.train()
     t_train = time.time()
@@ -169,6 +182,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         model=cfg.model.type, max_iters=cfg.train_cfg.max_iters,
         seed=cfg.get('randomness', {}).get('seed'),
         precision=_precision_of(runner),
+        grad_diagnostics=_grad_diagnostics_of(runner),
         seconds=dict(train=t_train - t_start, test=t_test - t_train),
         metrics={k: float(v) for k, v in metrics.items()},
         pictures=[str(p) for p in pictures])

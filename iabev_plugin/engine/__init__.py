@@ -1,6 +1,7 @@
 """Training-engine glue: mmengine hooks, loops and checkpoint handling."""
 from .checkpoint import (checkpoint_safe_globals, register_safe_checkpoint_loader,
                          safe_torch_load)
+from .diagnostics import GradientDiagnosticsHook
 from .distributed import prepare_cpu_distributed
 from .hooks import IterationSeedHook, iteration_seed
 from .optim_wrapper import AutocastOptimWrapper
@@ -9,4 +10,5 @@ register_safe_checkpoint_loader()
 
 __all__ = ['checkpoint_safe_globals', 'register_safe_checkpoint_loader',
            'safe_torch_load', 'IterationSeedHook', 'iteration_seed',
-           'prepare_cpu_distributed', 'AutocastOptimWrapper']
+           'prepare_cpu_distributed', 'AutocastOptimWrapper',
+           'GradientDiagnosticsHook']

@@ -1,0 +1,162 @@
+"""Training diagnostics: which loss drives which part of the model.
+
+:class:`GradientDiagnosticsHook` measures, every ``interval`` iterations on
+the iteration's own batch, the gradient norm that every loss term alone puts
+on every module group (backbone, neck, depth net, SPM decoders, stereo, BEV
+encoder, head), and the clip factor ``min(1, max_norm / total norm)`` that
+the optimizer wrapper's ``clip_grad`` applies to the sum.  Under gradient
+clipping, the term with the largest norm sets the update direction: this is
+how a loss that dominates from-scratch training is seen (issue 11).
+
+It costs one extra forward and one backward per loss term every
+``interval`` iterations.  The extra pass changes nothing in training: the
+model's buffers (BatchNorm statistics) are restored afterwards, the
+gradients it computes are never applied, and torch's RNG is re-seeded before
+every iteration by :class:`IterationSeedHook`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os.path as osp
+from collections import OrderedDict
+from typing import Dict, List, Optional, Sequence
+
+import torch
+from mmengine.hooks import Hook
+from mmengine.logging import print_log
+
+from iabev_plugin.registry import HOOKS
+from iabev_plugin.utils import atomic_write
+
+# sub-groups split out of a top-level child: (child, grandchild) -> group name
+DEFAULT_SPLITS = {('depth_net', 'decoders'): 'spm_decoders'}
+
+
+def module_groups(model: torch.nn.Module,
+                  splits: Dict[tuple, str] = DEFAULT_SPLITS
+                  ) -> 'OrderedDict[str, List[torch.nn.Parameter]]':
+    """Trainable parameters grouped by the model's top-level child (``stereo``,
+    ``img_backbone``, ...), with the ``splits`` carved out as own groups."""
+    groups: 'OrderedDict[str, List[torch.nn.Parameter]]' = OrderedDict()
+    for name, param in model.named_parameters():
+        if not param.requires_grad:
+            continue
+        parts = name.split('.')
+        group = splits.get(tuple(parts[:2]), parts[0])
+        groups.setdefault(group, []).append(param)
+    return groups
+
+
+def gradient_norms(losses: Dict[str, torch.Tensor],
+                   groups: 'OrderedDict[str, List[torch.nn.Parameter]]',
+                   max_norm: Optional[float] = None) -> Dict[str, object]:
+    """Per-loss, per-group L2 gradient norms of the loss terms ``losses``
+    (every key containing ``'loss'``; the graph is kept until the last one).
+
+    Returns ``dict(per_loss={loss: {group: norm}}, total_norm, clip_factor)``
+    where ``total_norm`` is the norm of the summed loss over all groups.
+    """
+    terms = {k: v for k, v in losses.items() if 'loss' in k and v.requires_grad}
+    params = [p for ps in groups.values() for p in ps]
+    bounds, start = {}, 0
+    for g, ps in groups.items():
+        bounds[g] = (start, start + len(ps))
+        start += len(ps)
+    per_loss: Dict[str, Dict[str, float]] = {}
+    total_sq = None
+    keys = list(terms)
+    summed: List[Optional[torch.Tensor]] = [None] * len(params)
+    for i, key in enumerate(keys):
+        grads = torch.autograd.grad(terms[key], params, allow_unused=True,
+                                    retain_graph=i < len(keys) - 1)
+        row = {}
+        for g, (a, b) in bounds.items():
+            sq = sum(float(x.detach().float().pow(2).sum())
+                     for x in grads[a:b] if x is not None)
+            row[g] = math.sqrt(sq)
+        per_loss[key] = row
+        for j, x in enumerate(grads):
+            if x is not None:
+                summed[j] = x.detach() if summed[j] is None else summed[j] + x
+    total_sq = sum(float(x.float().pow(2).sum()) for x in summed if x is not None)
+    total = math.sqrt(total_sq)
+    clip = 1.0 if not max_norm or total <= max_norm else max_norm / (total + 1e-6)
+    return dict(per_loss=per_loss, total_norm=total, clip_factor=clip)
+
+
+@HOOKS.register_module()
+class GradientDiagnosticsHook(Hook):
+    """Log per-loss, per-module-group gradient norms and the clip factor.
+
+    Args:
+        interval: every this many training iterations (and at iteration 1).
+        out_file: written into the work dir at the end of training (JSON:
+            one record per measured iteration).
+    """
+
+    priority = 'LOW'
+
+    def __init__(self, interval: int = 50,
+                 out_file: str = 'grad_diagnostics.json') -> None:
+        if interval <= 0:
+            raise ValueError(f'GradientDiagnosticsHook.interval: expected > 0, '
+                             f'got {interval}')
+        self.interval = int(interval)
+        self.out_file = out_file
+        self.history: List[dict] = []
+
+    def _max_norm(self, runner) -> Optional[float]:
+        clip = getattr(runner.optim_wrapper, 'clip_grad_kwargs', None) or {}
+        return clip.get('max_norm')
+
+    def after_train_iter(self, runner, batch_idx: int,
+                         data_batch: Optional[dict] = None,
+                         outputs: Optional[dict] = None) -> None:
+        it = runner.iter + 1
+        if data_batch is None or not (it == 1 or it % self.interval == 0):
+            return
+        model = runner.model
+        module = getattr(model, 'module', model)
+        buffers = {k: v.detach().clone() for k, v in module.named_buffers()}
+        try:
+            with runner.optim_wrapper.optim_context(module):
+                data = module.data_preprocessor(data_batch, True)
+                losses = module(**data, mode='loss')
+            record = gradient_norms(losses, module_groups(module),
+                                    self._max_norm(runner))
+        finally:
+            with torch.no_grad():
+                for k, v in module.named_buffers():
+                    v.copy_(buffers[k])
+            module.zero_grad(set_to_none=True)
+        record['iter'] = it
+        self.history.append(record)
+        top = {k: max(v.values()) for k, v in record['per_loss'].items()}
+        print_log(f'grad diagnostics (iter {it}): clip factor '
+                  f"{record['clip_factor']:.3f}, total norm "
+                  f"{record['total_norm']:.2f}; largest per loss: "
+                  + ', '.join(f'{k} {v:.2f}' for k, v in top.items()),
+                  logger='current')
+
+    def after_run(self, runner) -> None:
+        if self.history:
+            with atomic_write(osp.join(runner.work_dir, self.out_file)) as f:
+                json.dump(self.history, f, indent=1)
+
+
+def summarize(history: Sequence[dict]) -> Dict[str, object]:
+    """Means over the measured iterations: per loss and group, and the clip
+    factor (what ``demo_summary.json`` records)."""
+    if not history:
+        return {}
+    out: Dict[str, Dict[str, float]] = {}
+    for rec in history:
+        for loss, row in rec['per_loss'].items():
+            for g, v in row.items():
+                out.setdefault(loss, {}).setdefault(g, 0.0)
+                out[loss][g] += v / len(history)
+    return dict(mean_grad_norm=out,
+                mean_clip_factor=sum(r['clip_factor'] for r in history)
+                / len(history),
+                iterations=[r['iter'] for r in history])

@@ -1,0 +1,80 @@
+"""Gradient diagnostics: per-loss, per-group norms against autograd by hand;
+the hook leaves training untouched (buffers restored, no gradient left)."""
+import math
+from types import SimpleNamespace
+
+import pytest
+import torch
+from torch import nn
+
+from iabev_plugin.engine.diagnostics import (GradientDiagnosticsHook,
+                                             gradient_norms, module_groups,
+                                             summarize)
+
+
+class Toy(nn.Module):
+    def __init__(self):
+        super().__init__()
+        torch.manual_seed(0)
+        self.img_backbone = nn.Sequential(nn.Linear(3, 4), nn.BatchNorm1d(4))
+        self.depth_net = nn.Module()
+        self.depth_net.depth_net = nn.Linear(4, 2)
+        self.depth_net.decoders = nn.Linear(4, 2)
+        self.bbox_head = nn.Linear(4, 1)
+        self.data_preprocessor = lambda data, training: data
+
+    def forward(self, x, mode='loss'):
+        f = self.img_backbone(x)
+        return dict(loss_depth=self.depth_net.depth_net(f).pow(2).mean()
+                    + self.depth_net.decoders(f).pow(2).mean(),
+                    loss_heatmap=self.bbox_head(f).pow(2).mean() * 10,
+                    num_objects=torch.tensor(3.0))
+
+
+def _norm(grads):
+    return math.sqrt(sum(float(g.pow(2).sum()) for g in grads if g is not None))
+
+
+def test_norms_equal_autograd_by_hand():
+    model = Toy()
+    x = torch.randn(8, 3)
+    groups = module_groups(model)
+    assert list(groups) == ['img_backbone', 'depth_net', 'spm_decoders',
+                            'bbox_head']
+    rec = gradient_norms(model(x), groups, max_norm=0.5)
+    losses = model(x)
+    for key in ('loss_depth', 'loss_heatmap'):
+        for g, params in groups.items():
+            ref = _norm(torch.autograd.grad(losses[key], params,
+                                            retain_graph=True,
+                                            allow_unused=True))
+            assert rec['per_loss'][key][g] == pytest.approx(ref, rel=1e-5)
+    assert rec['per_loss']['loss_heatmap']['depth_net'] == 0.0
+    assert 'num_objects' not in rec['per_loss']
+    total = _norm(torch.autograd.grad(losses['loss_depth'] + losses['loss_heatmap'],
+                                      [p for ps in groups.values() for p in ps]))
+    assert rec['total_norm'] == pytest.approx(total, rel=1e-5)
+    assert rec['clip_factor'] == pytest.approx(min(1.0, 0.5 / total), rel=1e-4)
+
+
+def test_hook_restores_buffers_and_leaves_no_gradient(tmp_path):
+    model = Toy().train()
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    optim = SimpleNamespace(clip_grad_kwargs=dict(max_norm=5.0),
+                            optim_context=lambda m: torch.enable_grad())
+    runner = SimpleNamespace(model=model, optim_wrapper=optim, iter=49,
+                             work_dir=str(tmp_path))
+    hook = GradientDiagnosticsHook(interval=50)
+    hook.after_train_iter(runner, 0, dict(x=torch.randn(8, 3)))
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, before[k]), k       # BN statistics untouched
+    assert all(p.grad is None for p in model.parameters())
+    runner.iter = 50                              # iteration 51: not measured
+    hook.after_train_iter(runner, 0, dict(x=torch.randn(8, 3)))
+    assert [r['iter'] for r in hook.history] == [50]
+    hook.after_run(runner)
+    assert (tmp_path / 'grad_diagnostics.json').is_file()
+    s = summarize(hook.history)
+    assert s['iterations'] == [50] and 0 < s['mean_clip_factor'] <= 1
+    with pytest.raises(ValueError, match='interval'):
+        GradientDiagnosticsHook(interval=0)
