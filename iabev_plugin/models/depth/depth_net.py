@@ -16,13 +16,13 @@ The camera descriptor is built by :mod:`.camera_params`.
 """
 from __future__ import annotations
 
-import math
 from typing import Dict, List, Optional, Sequence, Union
 
 import torch
 import torch.nn as nn
 from mmengine.model import BaseModule
 
+from iabev_plugin.ops.deform_conv import DeformConv2dPack
 from iabev_plugin.registry import MODELS
 from iabev_plugin.models.backbones.norm import build_norm_layer
 from iabev_plugin.models.backbones.resnet import BasicBlock
@@ -131,60 +131,6 @@ class ASPP(nn.Module):
         return self.dropout(self.relu(self.bn1(self.conv1(x))))
 
 
-def _import_deform_conv2d():
-    try:
-        from torchvision.ops import deform_conv2d
-    except ImportError as exc:
-        raise ImportError(
-            'DepthNet(use_dcn=True) needs torchvision.ops.deform_conv2d, but '
-            'torchvision is not installed; install the torchvision build that '
-            'matches your torch, or set use_dcn=False') from exc
-    return deform_conv2d
-
-
-class DeformConv2dPack(BaseModule):
-    """Deformable conv v1 (mmcv's ``DCN``) on ``torchvision.ops.deform_conv2d``.
-
-    The offsets (2 per kernel tap and deform group, (dy, dx) pairs) come from
-    ``conv_offset``, zero-initialised so that the layer starts as a plain
-    grouped conv.  No bias, like mmcv's default.
-
-    ``forward(x (M, C_in, H, W)) -> (M, C_out, H, W)`` (stride 1, same padding).
-    """
-
-    def __init__(self, in_channels: int, out_channels: int,
-                 kernel_size: int = DCN_KERNEL, groups: int = 1,
-                 deform_groups: int = 1, init_cfg: Optional[dict] = None):
-        super().__init__(init_cfg=init_cfg)
-        if in_channels % groups or out_channels % groups:
-            raise ValueError(f'DeformConv2dPack: channels {in_channels} -> '
-                             f'{out_channels} must be divisible by groups='
-                             f'{groups}')
-        self._deform_conv2d = _import_deform_conv2d()
-        self.kernel_size = kernel_size
-        self.padding = kernel_size // 2
-        self.weight = nn.Parameter(torch.empty(
-            out_channels, in_channels // groups, kernel_size, kernel_size))
-        nn.init.kaiming_uniform_(self.weight, a=math.sqrt(5))
-        self.conv_offset = nn.Conv2d(
-            in_channels, deform_groups * 2 * kernel_size * kernel_size,
-            kernel_size, padding=self.padding, bias=True)
-        self._zero_offsets()
-
-    def _zero_offsets(self) -> None:
-        nn.init.zeros_(self.conv_offset.weight)
-        nn.init.zeros_(self.conv_offset.bias)
-
-    def init_weights(self) -> None:
-        super().init_weights()
-        self._zero_offsets()  # survive a parent's blanket conv init
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        offset = self.conv_offset(x)
-        return self._deform_conv2d(x, offset, self.weight,
-                                   padding=(self.padding, self.padding))
-
-
 @MODELS.register_module()
 class DepthNet(BaseModule):
     """Camera-aware depth and context network of BEVDepth.
@@ -195,8 +141,9 @@ class DepthNet(BaseModule):
         context_channels: channels of the context output (BEVDepth: 80).
         depth_channels: number of depth bins D (BEVDepth: 112).
         mlp_input_dim: length of the camera descriptor (27).
-        use_dcn: add BEVDepth's deformable 3x3 conv (groups ``dcn_groups``)
-            after ASPP; needs torchvision (clear ImportError otherwise).
+        use_dcn: add BEVDepth's deformable 3x3 conv (mmcv ``DCN`` v1, groups
+            ``dcn_groups``) after ASPP, the pure-PyTorch
+            :class:`iabev_plugin.ops.deform_conv.DeformConv2dPack`.
         dcn_groups: conv groups of the deformable conv.
         aspp_dilations: the three atrous rates after the 1x1 branch.
         aspp_dropout: dropout after ASPP.
@@ -241,7 +188,7 @@ class DepthNet(BaseModule):
         blocks.append(ASPP(mid_channels, mid_channels, aspp_dilations,
                            aspp_dropout, norm_cfg))
         blocks.append(DeformConv2dPack(mid_channels, mid_channels,
-                                       groups=dcn_groups)
+                                       DCN_KERNEL, groups=dcn_groups)
                       if use_dcn else nn.Identity())
         blocks.append(nn.Conv2d(mid_channels, depth_channels, 1))
         self.depth_conv = nn.Sequential(*blocks)

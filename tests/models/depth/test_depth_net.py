@@ -1,6 +1,5 @@
 """DepthNet: shapes, the camera gating against a functional recomputation,
 per-camera locality of the (B, N) -> B*N ordering, gradients, ASPP, DCN."""
-import importlib.util
 
 import pytest
 import torch
@@ -9,7 +8,6 @@ import torch.nn.functional as F
 from iabev_plugin.models.depth import ASPP
 from iabev_plugin.registry import MODELS
 
-HAS_TORCHVISION = importlib.util.find_spec('torchvision') is not None
 B, N, C_IN, MID, CTX, D, H, W = 2, 3, 12, 16, 5, 7, 4, 6
 
 
@@ -120,14 +118,8 @@ def test_bad_mlp_input():
         net(x, m[:1])
 
 
-@pytest.mark.skipif(HAS_TORCHVISION, reason='torchvision is installed')
-def test_dcn_without_torchvision_raises_clearly():
-    with pytest.raises(ImportError, match='torchvision'):
-        _net(use_dcn=True)
-
-
-@pytest.mark.skipif(not HAS_TORCHVISION, reason='needs torchvision')
 def test_dcn_zero_and_integer_offsets():
+    # pure PyTorch (iabev_plugin/ops/deform_conv.py): no torchvision needed
     from iabev_plugin.models.depth import DeformConv2dPack
     torch.manual_seed(0)
     dcn = DeformConv2dPack(8, 8, groups=4)
