@@ -1,7 +1,11 @@
-# IA-BEV ConvNeXt-B, 640x1600, nuScenes test (Table 2).  With a
-# local torchvision ConvNeXt-B checkpoint:
-#   --cfg-options model.img_backbone.init_cfg.type=Pretrained \
-#                 model.img_backbone.init_cfg.checkpoint=/path/convnext_base.pth
+# IA-BEV ConvNeXt-B, 640x1600, nuScenes, with BEVDepth's official 24-epoch
+# 640x1600 recipe (bev_depth_lss_r50_640x1600_128x128_24e_2key:
+# 24 epochs, no CBGS / EMA, weight decay 1e-3); no paper row by itself: the
+# Table 2 config, iabev_convnext-b_2key_640x1600_20e_cbgs_ema_nus.py, is this
+# one with the paper's main-results setup (20 epochs, CBGS, EMA).
+# The ImageNet ConvNeXt-B is a local file (never downloaded; missing ->
+# FileNotFoundError saying where to get it); from scratch:
+#   --cfg-options model.img_backbone.init_cfg=None
 _base_ = [
     '../_base_/datasets/nuscenes_640x1600.py',
     '../_base_/models/bevdepth_r50.py',
@@ -12,11 +16,16 @@ stereo_channels = 64
 model = dict(
     type='IABEV',
     img_backbone=dict(_delete_=True, type='ConvNeXt', arch='base',
-                      out_indices=(0, 1, 2, 3), drop_path_rate=0.2),
+                      out_indices=(0, 1, 2, 3), drop_path_rate=0.2,
+                      init_cfg=dict(
+                          type='Pretrained',
+                          checkpoint='checkpoints/convnext_base-6075fbad.pth')),
     img_neck=dict(in_channels=[128, 256, 512, 1024], return_stereo_feat=True,
                   stereo_in_index=0, stereo_channels=stereo_channels),
     depth_net=dict(_delete_=True, type='StructuralPriorsDepthNet',
-                   depth_net={{_base_.model.depth_net}}, num_groups=6,
+                   depth_net=dict(**_base_.model.depth_net, use_dcn=True,
+                                  dcn_groups=4),
+                   num_groups=6,
                    decoder_mode='category', use_box_embedding=True),
     instance_parser=dict(type='InstanceParser', stride={{_base_.feat_stride}},
                          score_thr=0.3),
@@ -26,5 +35,10 @@ model = dict(
     instance_depth_loss=dict(type='InstanceDepthLoss',
                              depth_bins={{_base_.depth_bins}},
                              loss_abs_weight=0.5, loss_rel_weight=2.0),
+    bbox_head=dict(train_cfg=dict(code_weights=[1.0] * 10)),
 )
 train_dataloader = dict(batch_size=2)
+# fp16 AMP; weight decay 1e-3 at high resolution; lr 2e-4 per 64 samples.
+optim_wrapper = dict(type='AmpOptimWrapper', dtype='float16',
+                     optimizer=dict(weight_decay=1e-3))
+auto_scale_lr = dict(enable=True, base_batch_size=64)

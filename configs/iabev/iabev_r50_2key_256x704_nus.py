@@ -1,5 +1,8 @@
-# IA-BEV R50, 2 key frames, 256x704, nuScenes (Tables 1-2): the BEVDepth
-# baseline with only the depth components and losses swapped.
+# IA-BEV R50, 2 key frames, 256x704, nuScenes, the paper's ablation setup
+# (24 epochs, no CBGS, no EMA): Table 3, row 4, SPM + SBL (0.367 mAP /
+# 0.461 NDS).  The BEVDepth baseline with only the depth components and
+# losses swapped.  The main-results setup (Table 1):
+# iabev_r50_2key_256x704_20e_cbgs_ema_nus.py.
 _base_ = ['../bevdepth/bevdepth_r50_2key_256x704_nus.py']
 
 stereo_channels = 64

@@ -32,6 +32,7 @@ from mmengine.logging import print_log
 from mmengine.model.weight_init import PretrainedInit
 
 from iabev_plugin.engine.checkpoint import safe_torch_load
+from .checkpoints import missing_checkpoint_message
 
 _URL_RE = re.compile(r'^[A-Za-z][A-Za-z0-9+.\-]*://')
 _PRETRAINED_KEYS = {'type', 'checkpoint', 'prefix', 'strict', 'map_location'}
@@ -95,9 +96,7 @@ def load_local_pretrained(module: nn.Module,
             f'local path (e.g. torchvision\'s resnet50-0676ba61.pth)')
     path = osp.expanduser(checkpoint)
     if not osp.isfile(path):
-        raise FileNotFoundError(
-            f'pretrained checkpoint {path!r} (init_cfg.checkpoint) does not '
-            f'exist')
+        raise FileNotFoundError(missing_checkpoint_message(checkpoint))
     state = _extract_state_dict(safe_torch_load(path, map_location), path)
     if prefix:
         state = {k[len(prefix):]: v for k, v in state.items()
