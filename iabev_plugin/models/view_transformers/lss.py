@@ -10,6 +10,9 @@ from iabev_plugin.ops import bev_pool
 from iabev_plugin.registry import MODELS
 from .frustum import (depth_bin_centers, feature_pixel_centers, frustum_points,
                       voxel_indices)
+from .official import (CONVENTIONS, official_depth_values,
+                       official_frustum_pixels, official_frustum_points,
+                       official_grid_size, official_voxel_indices)
 
 
 @MODELS.register_module()
@@ -21,14 +24,24 @@ class LSSViewTransformer(BaseModule):
             the BEV (augmented key-frame LiDAR) frame; z is collapsed.
         depth_bins: ``[start, stop, step]``; points are lifted at bin centres.
         feat_stride: stride of the image features w.r.t. the augmented image.
+        conventions: ``'iabev'`` (ours: bin centres, feature-cell-centre
+            pixels, floored cells) or ``'bevdepth_official'`` (BEVDepth's own
+            lift for its converted checkpoints: bin lower edges,
+            ``linspace(0, W - 1, fW)`` pixels, its ``ida`` convention,
+            truncated cells; :mod:`.official`, ``docs/official_recipe.md``).
     """
 
     def __init__(self,
                  bev: Dict[str, Sequence[float]],
                  depth_bins: Sequence[float] = (2.0, 58.0, 0.5),
                  feat_stride: int = 16,
+                 conventions: str = 'iabev',
                  init_cfg: Optional[dict] = None) -> None:
         super().__init__(init_cfg=init_cfg)
+        if conventions not in CONVENTIONS:
+            raise ValueError(f'LSSViewTransformer.conventions: expected one of '
+                             f'{CONVENTIONS}, got {conventions!r}')
+        self.conventions = conventions
         self.bev = {k: tuple(float(x) for x in v) for k, v in bev.items()}
         for axis in ('x', 'y', 'z'):
             if axis not in self.bev or len(self.bev[axis]) != 3:
@@ -39,6 +52,14 @@ class LSSViewTransformer(BaseModule):
         self.feat_stride = int(feat_stride)
         self.num_x = int(round((self.bev['x'][1] - self.bev['x'][0]) / self.bev['x'][2]))
         self.num_y = int(round((self.bev['y'][1] - self.bev['y'][0]) / self.bev['y'][2]))
+        if conventions == 'bevdepth_official':
+            nx, ny, _ = official_grid_size(self.bev['x'], self.bev['y'],
+                                           self.bev['z'])
+            if (nx, ny) != (self.num_x, self.num_y):
+                raise ValueError(
+                    f'LSSViewTransformer: BEVDepth truncates the grid size to '
+                    f'{(nx, ny)} cells, not {(self.num_x, self.num_y)}; pick '
+                    f'a grid whose extent is a whole number of cells')
 
     @property
     def num_depth_bins(self) -> int:
@@ -49,11 +70,21 @@ class LSSViewTransformer(BaseModule):
         """(B, N, D, H, W) flat BEV cell of every lifted point, batch offset
         included (``b * Y * X + iy * X + ix``), -1 outside the grid."""
         device, dtype = cam2img.device, torch.float32
-        pixels = feature_pixel_centers(feat_hw, self.feat_stride, device, dtype)
-        depths = depth_bin_centers(self.depth_bins, device, dtype)
-        pts = frustum_points(pixels, depths, cam2img.float(), img_aug.float(),
-                             cam2bev.float())
-        idx = voxel_indices(pts, self.bev['x'], self.bev['y'], self.bev['z'])
+        if self.conventions == 'bevdepth_official':
+            pixels = official_frustum_pixels(feat_hw, self.feat_stride, device)
+            depths = official_depth_values(self.depth_bins, device)
+            pts = official_frustum_points(pixels, depths, cam2img, img_aug,
+                                          cam2bev)
+            idx = official_voxel_indices(pts, self.bev['x'], self.bev['y'],
+                                         self.bev['z'])
+        else:
+            pixels = feature_pixel_centers(feat_hw, self.feat_stride, device,
+                                           dtype)
+            depths = depth_bin_centers(self.depth_bins, device, dtype)
+            pts = frustum_points(pixels, depths, cam2img.float(),
+                                 img_aug.float(), cam2bev.float())
+            idx = voxel_indices(pts, self.bev['x'], self.bev['y'],
+                                self.bev['z'])
         batch = cam2img.shape[0]
         offset = torch.arange(batch, device=device).view(-1, 1, 1, 1, 1) \
             * (self.num_x * self.num_y)
