@@ -90,3 +90,110 @@ if SCOPE not in _sys.modules:
     _alias.__path__ = []  # a package, so ``import iabev.registry`` resolves
     _sys.modules[SCOPE] = _alias
     _sys.modules[f'{SCOPE}.registry'] = _sys.modules[__name__]
+
+
+# ------------------------------------------------------------------ scopes --
+# A component of ours builds its children in scope ``iabev`` whatever the
+# caller's default scope is (an mmdet3d config runs under 'mmdet3d', where an
+# unscoped ``type='DepthNet'`` would not resolve).  A child that is not ours
+# (``type='mmdet3d.X'``, ``_scope_='mmdet3d'``, or an unscoped name that only
+# the caller's scope knows) is built in its own scope, so that *its* unscoped
+# children resolve there.  ``_FOREIGN_SCOPE`` remembers the nearest caller
+# scope that is not ours while our components build nested children.
+from contextvars import ContextVar  # noqa: E402
+from importlib import import_module  # noqa: E402
+from typing import Any, Optional  # noqa: E402
+
+from mmengine.registry import DefaultScope  # noqa: E402
+
+_FOREIGN_SCOPE: ContextVar[Optional[str]] = ContextVar('iabev_foreign_scope',
+                                                       default=None)
+
+
+def _current_scope() -> Optional[str]:
+    current = DefaultScope.get_current_instance()
+    return None if current is None else current.scope_name
+
+
+def _scope_registry(registry: Registry, scope: str) -> Optional[Registry]:
+    """The registry of ``scope`` in ``registry``'s tree (None if absent),
+    importing ``<scope>.registry`` first as mmengine does."""
+    root = registry._get_root_registry()
+    found = root._search_child(scope)
+    if found is None:
+        try:
+            import_module(f'{scope}.registry')
+        except Exception:  # noqa: BLE001  (not a package with a registry)
+            return None
+        found = root._search_child(scope)
+    return found
+
+
+def resolve_scope(registry: Registry, obj_type: Any,
+                  fallback: Optional[str] = None) -> str:
+    """The scope in which a child of type ``obj_type`` is built.
+
+    * a class or callable: ours;
+    * ``'scope.Name'`` with ``scope`` a registry scope of the tree: ``scope``;
+    * ``'Name'`` known to our registry or its ancestors (mmengine's root):
+      ours;
+    * otherwise ``'Name'`` known to the ``fallback`` scope's registry:
+      ``fallback`` (the caller's scope, e.g. SPM wrapping a foreign depth net).
+
+    Raises:
+        KeyError: ``Name`` is in neither scope.
+    """
+    if not isinstance(obj_type, str):
+        return SCOPE
+    prefix, name = Registry.split_scope_key(obj_type)
+    if prefix is not None and _scope_registry(registry, prefix) is not None:
+        return prefix
+    if registry.get(obj_type) is not None:
+        return SCOPE
+    if fallback is not None and fallback != SCOPE:
+        other = _scope_registry(registry, fallback)
+        if other is not None and other.get(obj_type) is not None:
+            return fallback
+    where = f'the {SCOPE}::{registry.name} registry'
+    if fallback is not None and fallback != SCOPE:
+        where += f' nor in the {fallback}::{registry.name} registry'
+    raise KeyError(f'{obj_type} is not in {where}; register it, or name its '
+                   f"scope ('<scope>.{name}' or _scope_='<scope>')")
+
+
+def build_in_scope(registry: Registry, cfg: dict,
+                   default_args: Optional[dict] = None) -> Any:
+    """Build a child of one of our components from ``cfg`` with ``registry``
+    (one of this module's registries), under the scope of :func:`resolve_scope`.
+
+    This is what every ``__init__`` of the package uses instead of
+    ``registry.build(cfg)``: mmengine's plain build resolves an unscoped
+    ``type`` in the caller's *default* scope, which inside an mmdet3d config
+    is ``'mmdet3d'``.  An explicit ``_scope_`` in ``cfg`` is kept (mmengine's
+    rule).  The caller's scope stays the fallback for the whole nested build.
+    """
+    if not isinstance(cfg, dict):
+        raise TypeError(f'cfg: expected a config dict, got {type(cfg).__name__}')
+    current = _current_scope()
+    fallback = current if current not in (None, SCOPE) else _FOREIGN_SCOPE.get()
+    args = dict(cfg)
+    if '_scope_' not in args:
+        obj_type = args.get('type', (default_args or {}).get('type'))
+        if obj_type is None:
+            raise KeyError(f'cfg: expected a "type" key, got {cfg}')
+        args['_scope_'] = resolve_scope(registry, obj_type, fallback)
+    token = _FOREIGN_SCOPE.set(fallback)
+    try:
+        return registry.build(args, default_args=default_args)
+    finally:
+        _FOREIGN_SCOPE.reset(token)
+
+
+def build_model(cfg: dict, default_args: Optional[dict] = None) -> Any:
+    """:func:`build_in_scope` with :data:`MODELS`."""
+    return build_in_scope(MODELS, cfg, default_args)
+
+
+def build_task_util(cfg: dict, default_args: Optional[dict] = None) -> Any:
+    """:func:`build_in_scope` with :data:`TASK_UTILS`."""
+    return build_in_scope(TASK_UTILS, cfg, default_args)

@@ -7,7 +7,7 @@ from typing import Dict, List, Union
 import numpy as np
 from mmengine.dataset import BaseDataset
 
-from ..registry import DATASETS
+from ..registry import DATASETS, build_in_scope
 
 
 @DATASETS.register_module()
@@ -32,7 +32,7 @@ class CBGSDataset:
     def __init__(self, dataset: Union[BaseDataset, dict], seed: int = 0,
                  lazy_init: bool = False) -> None:
         if isinstance(dataset, dict):
-            self.dataset = DATASETS.build(dataset)
+            self.dataset = build_in_scope(DATASETS, dataset)
         elif hasattr(dataset, 'get_cat_ids'):
             self.dataset = dataset
         else:

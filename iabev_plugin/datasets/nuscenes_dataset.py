@@ -8,7 +8,7 @@ from typing import Any, Dict, List, Optional, Sequence, Set
 import numpy as np
 from mmengine.dataset import BaseDataset
 
-from ..registry import DATASETS
+from ..registry import DATASETS, TRANSFORMS, build_in_scope
 from ..structures.classes import CAMERA_NAMES, NUSCENES_CLASSES
 from ..structures.geometry import as_matrix, intrinsics_to_cam2img
 
@@ -90,6 +90,11 @@ class NuScenesTemporalDataset(BaseDataset):
             raise ValueError('cameras: expected at least one camera name')
         self.use_valid_flag = use_valid_flag
         self.filter_empty_gt = filter_empty_gt
+        # the pipeline's transforms resolve in our scope under any default
+        # scope (mmengine's Compose would use the caller's)
+        kwargs['pipeline'] = [build_in_scope(TRANSFORMS, t)
+                              if isinstance(t, dict) else t
+                              for t in kwargs.get('pipeline', [])]
         super().__init__(ann_file=ann_file, metainfo=metainfo,
                          data_root=data_root, test_mode=test_mode, **kwargs)
 

@@ -27,7 +27,7 @@ from torch import Tensor
 
 from iabev_plugin.models.backbones.resnet import STEM_STRIDE, ResNet
 from iabev_plugin.models.necks import second_fpn as _second_fpn  # noqa: F401 (registers SECONDFPN)
-from iabev_plugin.registry import MODELS
+from iabev_plugin.registry import MODELS, build_model
 
 #: BEVDepth's BEV trunk and neck (2 key frames: 2 x 80 BEV channels).
 DEFAULT_TRUNK = dict(type='BEVResNet', in_channels=160, depth=18,
@@ -125,8 +125,8 @@ class BEVEncoder(BaseModule):
     def __init__(self, trunk: Optional[dict] = None,
                  neck: Optional[dict] = None, init_cfg=None):
         super().__init__(init_cfg=init_cfg)
-        self.trunk = MODELS.build(DEFAULT_TRUNK if trunk is None else trunk)
-        self.neck = MODELS.build(DEFAULT_NECK if neck is None else neck)
+        self.trunk = build_model(DEFAULT_TRUNK if trunk is None else trunk)
+        self.neck = build_model(DEFAULT_NECK if neck is None else neck)
 
     def forward(self, x: Tensor) -> List[Tensor]:
         """(B, C, Y, X) -> the neck's one-element list ``[(B, C', Y, X)]``."""

@@ -68,7 +68,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 from mmengine.model import BaseModule, ModuleList
 
-from iabev_plugin.registry import MODELS
+from iabev_plugin.registry import MODELS, build_model
 from iabev_plugin.structures.classes import SPM_GROUPS
 from .object_pixels import ObjectPixels
 
@@ -197,7 +197,7 @@ class StructuralPriorsDepthNet(BaseModule):
         if num_groups < 1:
             raise ValueError(f'StructuralPriorsDepthNet.num_groups: expected '
                              f'>= 1, got {num_groups}')
-        self.depth_net = MODELS.build(depth_net)
+        self.depth_net = build_model(depth_net)
         self.num_groups = num_groups
         self.decoder_mode = decoder_mode
         self.use_box_embedding = use_box_embedding

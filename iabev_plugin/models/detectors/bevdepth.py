@@ -6,7 +6,7 @@ from typing import Dict, List, Optional, Tuple
 import torch
 from mmengine.model import BaseModel
 
-from iabev_plugin.registry import MODELS
+from iabev_plugin.registry import MODELS, build_model
 from iabev_plugin.structures import transform_boxes
 from ..depth.camera_params import build_mlp_input
 
@@ -53,15 +53,19 @@ class BEVDepth(BaseModel):
                  channels_last: bool = False,
                  data_preprocessor: Optional[dict] = None,
                  init_cfg: Optional[dict] = None) -> None:
-        super().__init__(data_preprocessor=data_preprocessor or
-                         dict(type='BEVDataPreprocessor'), init_cfg=init_cfg)
-        self.img_backbone = MODELS.build(img_backbone)
-        self.img_neck = MODELS.build(img_neck)
-        self.depth_net = MODELS.build(depth_net)
-        self.view_transformer = MODELS.build(view_transformer)
-        self.bev_encoder = MODELS.build(bev_encoder)
-        self.bbox_head = MODELS.build(bbox_head)
-        self.depth_loss = MODELS.build(depth_loss) if depth_loss else None
+        # built here, not by mmengine's BaseModel (which would resolve it in
+        # the caller's default scope)
+        if data_preprocessor is None or isinstance(data_preprocessor, dict):
+            data_preprocessor = build_model(
+                data_preprocessor or dict(type='BEVDataPreprocessor'))
+        super().__init__(data_preprocessor=data_preprocessor, init_cfg=init_cfg)
+        self.img_backbone = build_model(img_backbone)
+        self.img_neck = build_model(img_neck)
+        self.depth_net = build_model(depth_net)
+        self.view_transformer = build_model(view_transformer)
+        self.bev_encoder = build_model(bev_encoder)
+        self.bbox_head = build_model(bbox_head)
+        self.depth_loss = build_model(depth_loss) if depth_loss else None
         if num_frames not in (1, 2):
             raise ValueError(f'BEVDepth.num_frames: expected 1 or 2, got {num_frames}')
         self.num_frames = num_frames

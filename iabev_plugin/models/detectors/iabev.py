@@ -5,7 +5,7 @@ from typing import Dict, List, Optional, Tuple
 
 import torch
 
-from iabev_plugin.registry import MODELS
+from iabev_plugin.registry import MODELS, build_model
 from ..depth.camera_params import build_mlp_input
 from ..depth.self_boosting_stereo import add_stereo_logits, stereo_geometry
 from .bevdepth import BEVDepth
@@ -41,16 +41,16 @@ class IABEV(BEVDepth):
     def __init__(self, instance_parser: dict, stereo: Optional[dict] = None,
                  instance_depth_loss: Optional[dict] = None, **kwargs) -> None:
         super().__init__(**kwargs)
-        self.instance_parser = MODELS.build(instance_parser)
+        self.instance_parser = build_model(instance_parser)
         if self.instance_parser.stride != self.view_transformer.feat_stride:
             raise ValueError(
                 f'IABEV: instance_parser.stride ({self.instance_parser.stride}) '
                 f'must equal view_transformer.feat_stride '
                 f'({self.view_transformer.feat_stride})')
-        self.stereo = MODELS.build(stereo) if stereo else None
+        self.stereo = build_model(stereo) if stereo else None
         if self.stereo is not None and self.num_frames < 2:
             raise ValueError('IABEV: stereo needs num_frames=2')
-        self.instance_depth_loss = MODELS.build(instance_depth_loss) \
+        self.instance_depth_loss = build_model(instance_depth_loss) \
             if instance_depth_loss else None
 
     def extract_feat(self, inputs: dict, data_samples=None):

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from iabev_plugin.models.backbones.norm import build_norm_layer
 from iabev_plugin.models import losses as _losses  # noqa: F401 (registers the losses)
 from iabev_plugin.ops.nms import circle_nms, size_aware_circle_nms
-from iabev_plugin.registry import MODELS, TASK_UTILS
+from iabev_plugin.registry import MODELS, build_model, build_task_util
 from iabev_plugin.structures.classes import NUSCENES_CLASSES
 from . import bbox_coder as _coder  # noqa: F401 (registers the coder)
 from .target_utils import draw_gaussian_heatmaps, gaussian_radius
@@ -212,15 +212,15 @@ class CenterHead(BaseModule):
             raise KeyError('CenterHead: bbox_coder needs the BEV grid '
                            "'bev' = dict(x=[min, max, cell], y=..., z=...)")
         coder_cfg.setdefault('code_size', 9 if 'vel' in self.reg_keys else 7)
-        self.bbox_coder = TASK_UTILS.build(coder_cfg)
+        self.bbox_coder = build_task_util(coder_cfg)
         code_len = sum(dict(REG_HEADS)[k] for k in self.reg_keys)
         if len(self.train_cfg['code_weights']) != code_len:
             raise ValueError(
                 f'train_cfg.code_weights: expected {code_len} weights for '
                 f'heads {self.reg_keys}, got {len(self.train_cfg["code_weights"])}')
-        self.loss_cls = MODELS.build(loss_cls or dict(
+        self.loss_cls = build_model(loss_cls or dict(
             type='GaussianFocalLoss', reduction='mean'))
-        self.loss_bbox = MODELS.build(loss_bbox or dict(
+        self.loss_bbox = build_model(loss_bbox or dict(
             type='L1Loss', reduction='mean', loss_weight=0.25))
 
         self.shared_conv = _conv_norm_relu(in_channels, share_conv_channel, 3,
@@ -232,7 +232,7 @@ class CenterHead(BaseModule):
         for num_cls in self.num_classes:
             heads = copy.deepcopy(common_heads)
             heads['heatmap'] = (num_cls, num_heatmap_convs)
-            self.task_heads.append(MODELS.build(dict(
+            self.task_heads.append(build_model(dict(
                 sep_cfg, in_channels=share_conv_channel, heads=heads)))
 
     # ------------------------------------------------------------------ setup
