@@ -7,7 +7,19 @@ PY     := $(VENV)/bin/python
 PIP    := $(VENV)/bin/pip
 TORCH_VERSION ?= 2.13.0
 
-.PHONY: install test demo demo-bevdepth clean
+# mmdetection3d interop (tests/interop): pure wheels only, --no-deps so that pip
+# cannot touch our pins (letting it resolve pulls numpy 2 and opencv-python).
+# mmcv-lite has no compiled ops: the tests stand in for mmcv._ext (their
+# conftest, never the package).  numba / llvmlite: mmdet3d's box ops and circle
+# NMS; trimesh, six, terminaltables: imported by mmdet3d / mmdet at import.
+# mmengine's `mmdet3d::` config bases need pkg_resources: setuptools is added
+# only to a venv that has none.
+MMDET3D_WHEELS := mmcv-lite==2.1.0 mmdet==3.3.0 mmdet3d==1.4.0 \
+	numba==0.60.0 llvmlite==0.43.0 trimesh==4.4.9 six==1.17.0 \
+	terminaltables==3.1.10
+SETUPTOOLS_VERSION ?= 75.8.0
+
+.PHONY: install install-mmdet3d test test-mmdet3d demo demo-bevdepth clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -19,8 +31,25 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 
 install: $(VENV)/.installed
 
-test: install
+# fails if the install changed or removed any package that was there before
+$(VENV)/.mmdet3d: $(VENV)/.installed Makefile
+	$(PIP) freeze --all --exclude-editable | sort > $@.before
+	$(PIP) install --quiet --no-deps $(MMDET3D_WHEELS)
+	$(PY) -c "import pkg_resources" 2>/dev/null || \
+		$(PIP) install --quiet --no-deps setuptools==$(SETUPTOOLS_VERSION)
+	$(PIP) freeze --all --exclude-editable | sort > $@.after
+	@changed="$$(comm -23 $@.before $@.after)"; if [ -n "$$changed" ]; then \
+		echo "install-mmdet3d changed pinned packages: $$changed"; exit 1; fi
+	rm -f $@.before $@.after
+	touch $@
+
+install-mmdet3d: $(VENV)/.mmdet3d
+
+test: install install-mmdet3d
 	$(PY) -m pytest tests
+
+test-mmdet3d: install-mmdet3d
+	$(PY) -m pytest tests/interop tests/registry
 
 demo: install
 	$(PY) -m iabev_plugin demo

@@ -376,8 +376,9 @@ class BEVFusionViewTransform(BaseModule):
         channels = context.shape[1]
         depth_p = logits.softmax(1).permute(0, 2, 3, 1).reshape(-1, num_d)
         ctx_p = context.permute(0, 2, 3, 1).reshape(-1, channels)
+        # contiguous: bev_pool views its index flat
         idx_p = idx.reshape(batch * num_cams, num_d, fh, fw).permute(
-            0, 2, 3, 1).reshape(-1, num_d)
+            0, 2, 3, 1).reshape(-1, num_d).contiguous()
         nx, ny, nz = self.grid['x'], self.grid['y'], self.grid['z']
         bev = bev_pool(depth_p, ctx_p, idx_p, batch * nz * nx * ny)
         bev = bev.view(batch, nz, nx, ny, channels).permute(0, 1, 4, 2, 3)

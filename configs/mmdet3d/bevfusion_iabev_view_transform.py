@@ -1,0 +1,44 @@
+# BEVFusion (mmdetection3d projects/BEVFusion) with IA-BEV's depth in its
+# camera branch: the view transform is swapped for
+# iabev.BEVFusionViewTransform running our camera-aware DepthNet inside SPM
+# (category-specific decoders on the parsed object pixels) and our pure
+# PyTorch Lift-Splat, on BEVFusion's own grid, depths and BEV layout.
+# Everything else (Swin image backbone, LiDAR branch, fuser, TransFusion head,
+# pipelines, schedule) is BEVFusion's nuScenes camera + LiDAR config.
+#
+# Run from an mmdetection3d checkout (BEVFusion's projects/ is not in the
+# wheel, and its LiDAR branch, voxelisation and head need compiled ops):
+#   MMDET3D_ROOT=/path/to/mmdetection3d python tools/train.py \
+#       /path/to/iabev-plugin/configs/mmdet3d/bevfusion_iabev_view_transform.py
+# See README "Using IA-BEV inside mmdet3d" for the depth / instance losses
+# (BEVFusion's loss() sees only the BEV map) and for the 2D instances.
+_base_ = ['{{$MMDET3D_ROOT:.}}/projects/BEVFusion/configs/'
+          'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py']
+custom_imports = dict(imports=['projects.BEVFusion.bevfusion', 'iabev_plugin'],
+                      allow_failed_imports=False)
+
+dbound = [1.0, 60.0, 0.5]     # BEVFusion's: 118 depths 1.0, 1.5, ..., 59.5
+model = dict(
+    view_transform=dict(
+        _delete_=True,
+        type='iabev.BEVFusionViewTransform',
+        in_channels=256,
+        out_channels=80,
+        image_size=[256, 704],
+        feature_size=[32, 88],
+        xbound=[-54.0, 54.0, 0.3],
+        ybound=[-54.0, 54.0, 0.3],
+        zbound=[-10.0, 10.0, 20.0],
+        dbound=dbound,
+        downsample=2,
+        # children resolve in scope iabev under BEVFusion's default scope
+        depth_net=dict(
+            type='StructuralPriorsDepthNet',
+            depth_net=dict(type='DepthNet', in_channels=256, mid_channels=256,
+                           context_channels=80, depth_channels=118),
+            num_groups=6, decoder_mode='category'),
+        instance_parser=dict(type='InstanceParser', stride=8, score_thr=0.3),
+        # our losses, on the converted bins (centres = BEVFusion's depths)
+        depth_loss=dict(type='DepthBCELoss', loss_weight=3.0),
+        instance_depth_loss=dict(type='InstanceDepthLoss',
+                                 loss_abs_weight=0.5, loss_rel_weight=2.0)))

@@ -1,0 +1,53 @@
+"""mmdet3d interop tests: skipped without mmdet3d; the ``mmcv._ext`` stand-in.
+
+mmdet3d 1.4.0 imports ``mmcv.ops`` at module level (``structures/bbox_3d/
+base_box3d.py``, open-mmlab/mmdetection3d#3093), and mmcv-lite has no compiled
+``mmcv._ext``.  When it is missing, this conftest (and nothing in the package)
+puts a stand-in module in ``sys.modules``: every attribute is a function that
+raises :class:`CompiledOpUnavailable` when called, so mmcv's
+``load_ext`` checks pass, everything imports, and a compiled op fails loudly
+the moment it is used.  With a full (compiled) mmcv installed, the real
+extension is used and no stand-in is made.
+"""
+import importlib
+import importlib.util
+import sys
+import types
+
+INSTALL_HINT = ('make install-mmdet3d (pure wheels: mmcv-lite 2.1.0, mmdet 3.3.0, '
+                'mmdet3d 1.4.0, --no-deps)')
+MISSING = [m for m in ('mmcv', 'mmdet', 'mmdet3d')
+           if importlib.util.find_spec(m) is None]
+
+
+class CompiledOpUnavailable(RuntimeError):
+    """A compiled mmcv op was called, but mmcv._ext is the test stand-in."""
+
+
+def _stand_in() -> types.ModuleType:
+    module = types.ModuleType('mmcv._ext', 'test stand-in for the compiled '
+                              'ops mmcv-lite lacks (tests/interop/conftest.py)')
+
+    def __getattr__(name):
+        if name.startswith('__'):
+            raise AttributeError(name)
+
+        def op(*args, **kwargs):
+            raise CompiledOpUnavailable(
+                f'mmcv._ext.{name} is a compiled op; mmcv-lite has none '
+                f'(this is the tests\' stand-in)')
+        op.__name__ = op.__qualname__ = name
+        return op
+
+    module.__getattr__ = __getattr__
+    module.IS_STAND_IN = True
+    return module
+
+
+STAND_IN = False
+if not MISSING:
+    try:
+        importlib.import_module('mmcv._ext')
+    except ImportError:
+        sys.modules['mmcv._ext'] = _stand_in()
+        STAND_IN = True
