@@ -5,7 +5,7 @@ from typing import Dict, List, Optional
 
 import torch
 
-from iabev_plugin.registry import MODELS
+from iabev_plugin.registry import MODELS, build_model
 from ..depth.camera_params import build_mlp_input
 from iabev_plugin.structures.camera_geometry import FrameGeometry
 from ..depth.self_boosting_stereo import FUSIONS, fuse_stereo
@@ -50,16 +50,16 @@ class IABEV(BEVDepth):
             raise ValueError(f'IABEV.stereo_fusion: expected one of {FUSIONS}, '
                              f'got {stereo_fusion!r}')
         self.stereo_fusion = stereo_fusion
-        self.instance_parser = MODELS.build(instance_parser)
+        self.instance_parser = build_model(instance_parser)
         if self.instance_parser.stride != self.view_transformer.feat_stride:
             raise ValueError(
                 f'IABEV: instance_parser.stride ({self.instance_parser.stride}) '
                 f'must equal view_transformer.feat_stride '
                 f'({self.view_transformer.feat_stride})')
-        self.stereo = MODELS.build(stereo) if stereo else None
+        self.stereo = build_model(stereo) if stereo else None
         if self.stereo is not None and self.num_frames < 2:
             raise ValueError('IABEV: stereo needs num_frames=2')
-        self.instance_depth_loss = MODELS.build(instance_depth_loss) \
+        self.instance_depth_loss = build_model(instance_depth_loss) \
             if instance_depth_loss else None
 
     def extract_feat(self, inputs: dict, data_samples=None):
