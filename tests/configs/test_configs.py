@@ -14,8 +14,11 @@ from iabev_plugin.registry import MODELS
 
 REPO = Path(__file__).resolve().parents[2]
 CONFIGS = REPO / 'configs'
+# configs/mmdet3d/ inherit mmdet3d's own configs (its repository's projects/),
+# which no wheel ships: tests/interop covers them where mmdet3d is present
 ALL_CONFIGS = sorted(p.relative_to(CONFIGS).as_posix()
-                     for p in CONFIGS.rglob('*.py'))
+                     for p in CONFIGS.rglob('*.py')
+                     if p.relative_to(CONFIGS).parts[0] != 'mmdet3d')
 IABEV_R50 = 'iabev/iabev_r50_2key_256x704_nus.py'
 BEVDEPTH_R50 = 'bevdepth/bevdepth_r50_2key_256x704_nus.py'
 # (IA-BEV config, its BEVDepth parent)

@@ -10,6 +10,7 @@ the moment it is used.  With a full (compiled) mmcv installed, the real
 extension is used and no stand-in is made.
 """
 import importlib
+import importlib.machinery
 import importlib.util
 import sys
 import types
@@ -40,6 +41,9 @@ def _stand_in() -> types.ModuleType:
         return op
 
     module.__getattr__ = __getattr__
+    # a spec, so that importlib.util.find_spec('mmcv._ext') (mmengine's
+    # environment report in every Runner) answers instead of raising
+    module.__spec__ = importlib.machinery.ModuleSpec('mmcv._ext', None)
     module.IS_STAND_IN = True
     return module
 

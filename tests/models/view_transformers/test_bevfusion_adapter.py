@@ -22,7 +22,8 @@ from iabev_plugin.models.view_transformers import (BEVFusionViewTransform,
                                                    bevfusion_geometry,
                                                    dbound_to_depth_bins)
 from iabev_plugin.models.view_transformers.frustum import (
-    depth_bin_centers, feature_pixel_centers)
+    feature_pixel_centers)
+from iabev_plugin.structures.depth_bins import DepthBins
 
 B, N = 2, 3
 IMAGE_HW, FEAT_HW = (32, 64), (4, 8)
@@ -181,7 +182,7 @@ def test_dbound_to_depth_bins_centres_are_bevfusion_depths(dbound, expected):
     assert bins == pytest.approx(expected)
     starts = torch.arange(*dbound, dtype=torch.float32)
     assert num_depth_bins(bins) == starts.numel()
-    torch.testing.assert_close(depth_bin_centers(bins), starts, rtol=0,
+    torch.testing.assert_close(DepthBins.of(bins).centers(), starts, rtol=0,
                                atol=1e-5)
     # bin k of our losses covers [d_k - step/2, d_k + step/2)
     step = dbound[2]
