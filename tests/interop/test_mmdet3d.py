@@ -48,7 +48,7 @@ from iabev_plugin.structures.classes import NUSCENES_CLASSES  # noqa: E402
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 MIXED_CONFIG = HERE / 'configs' / 'mixed_lss_centerhead.py'
-BEVFUSION_CONFIG = REPO / 'configs' / 'mmdet3d' / \
+BEVFUSION_CONFIG = REPO / 'examples' / 'mmdet3d' / \
     'bevfusion_iabev_view_transform.py'
 BEVFUSION_BASE = 'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py'
 TINY_IABEV = REPO / 'configs' / 'tests' / 'iabev_tiny_synthetic.py'
@@ -341,11 +341,11 @@ def test_compiled_ops_raise_with_the_stand_in(mixed_cfg, mmdet3d_scope):
     inputs, samples = make_batch()
     with torch.no_grad():
         feats, _, _ = model.bev_features(inputs, samples)
-        with pytest.raises(RuntimeError, match='compiled op'):
+        with pytest.raises(RuntimeError, match='nms_rotated is a compiled op'):
             model.bbox_head.predict_by_feat(model.bbox_head(feats),
                                             [s.metainfo for s in samples])
     boxes = samples[0].gt_instances_3d.bboxes_3d
-    with pytest.raises(RuntimeError, match='compiled op'):
+    with pytest.raises(RuntimeError, match='box_iou_rotated is a compiled op'):
         LiDARInstance3DBoxes.overlaps(boxes, boxes)
 
 
@@ -369,7 +369,7 @@ def test_full_iabev_builds_under_the_mmdet3d_scope(mmdet3d_scope):
 
 def test_readme_bevfusion_config_swaps_in_the_adapter(tmp_path, mmdet3d_scope,
                                                       monkeypatch):
-    """configs/mmdet3d/bevfusion_iabev_view_transform.py on a stand-in of
+    """examples/mmdet3d/bevfusion_iabev_view_transform.py on a stand-in of
     BEVFusion's nuScenes config (projects/ is not in the wheel): the view
     transform becomes ours and runs on BEVFusion's matrices."""
     base_dir = tmp_path / 'projects' / 'BEVFusion' / 'configs'

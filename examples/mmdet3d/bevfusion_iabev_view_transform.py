@@ -9,7 +9,7 @@
 # Run from an mmdetection3d checkout (BEVFusion's projects/ is not in the
 # wheel, and its LiDAR branch, voxelisation and head need compiled ops):
 #   MMDET3D_ROOT=/path/to/mmdetection3d python tools/train.py \
-#       /path/to/iabev-plugin/configs/mmdet3d/bevfusion_iabev_view_transform.py
+#       /path/to/iabev-plugin/examples/mmdet3d/bevfusion_iabev_view_transform.py
 # See README "Using IA-BEV inside mmdet3d" for the depth / instance losses
 # (BEVFusion's loss() sees only the BEV map) and for the 2D instances.
 _base_ = ['{{$MMDET3D_ROOT:.}}/projects/BEVFusion/configs/'
