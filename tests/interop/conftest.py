@@ -3,11 +3,15 @@
 mmdet3d 1.4.0 imports ``mmcv.ops`` at module level (``structures/bbox_3d/
 base_box3d.py``, open-mmlab/mmdetection3d#3093), and mmcv-lite has no compiled
 ``mmcv._ext``.  When it is missing, this conftest (and nothing in the package)
-puts a stand-in module in ``sys.modules``: every attribute is a function that
-raises :class:`CompiledOpUnavailable` when called, so mmcv's
-``load_ext`` checks pass, everything imports, and a compiled op fails loudly
-the moment it is used.  With a full (compiled) mmcv installed, the real
-extension is used and no stand-in is made.
+puts a stand-in module in ``sys.modules`` while it imports the mmcv / mmdet /
+mmdet3d modules the tests use: every attribute is a function that raises
+:class:`CompiledOpUnavailable` when called, so mmcv's ``load_ext`` checks pass,
+everything imports, and a compiled op fails loudly the moment it is used.
+Then the stand-in leaves ``sys.modules`` again (the imported ops keep their
+reference), so nothing else in the session - mmengine's
+``mmcv_full_available()`` above all - ever sees a fake ``mmcv._ext``.  With a
+full (compiled) mmcv installed, the real extension is used and no stand-in is
+made.
 """
 import importlib
 import importlib.util
@@ -44,10 +48,17 @@ def _stand_in() -> types.ModuleType:
     return module
 
 
-STAND_IN = False
+# everything the interop tests import or build lazily (registry locations)
+PRELOAD = ('mmcv.ops', 'mmdet.models', 'mmdet3d.structures', 'mmdet3d.models',
+           'mmdet3d.datasets')
 if not MISSING:
     try:
         importlib.import_module('mmcv._ext')
     except ImportError:
         sys.modules['mmcv._ext'] = _stand_in()
-        STAND_IN = True
+        try:
+            for name in PRELOAD:
+                importlib.import_module(name)
+        finally:
+            del sys.modules['mmcv._ext']
+

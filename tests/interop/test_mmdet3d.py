@@ -9,8 +9,8 @@ Exercised here: mmdet3d's config inheritance (``mmdet3d::`` bases) and
 checked to raise with the conftest's ``mmcv._ext`` stand-in.
 """
 import copy
+import importlib
 import math
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +52,9 @@ BEVFUSION_CONFIG = REPO / 'examples' / 'mmdet3d' / \
     'bevfusion_iabev_view_transform.py'
 BEVFUSION_BASE = 'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py'
 TINY_IABEV = REPO / 'configs' / 'tests' / 'iabev_tiny_synthetic.py'
-STAND_IN = getattr(sys.modules.get('mmcv._ext'), 'IS_STAND_IN', False)
+# mmcv's ops loaded against the conftest's stand-in (not in sys.modules)
+STAND_IN = getattr(importlib.import_module('mmcv.ops.nms').ext_module,
+                   'IS_STAND_IN', False)
 
 BATCH, NUM_CAMS = 2, 2
 IMG_HW, STRIDE = (64, 128), 16
