@@ -38,7 +38,9 @@ $(VENV)/.mmdet3d: $(VENV)/.installed Makefile
 	$(PY) -c "import pkg_resources" 2>/dev/null || \
 		$(PIP) install --quiet --no-deps setuptools==$(SETUPTOOLS_VERSION)
 	$(PIP) freeze --all --exclude-editable | sort > $@.after
-	@changed="$$(comm -23 $@.before $@.after)"; if [ -n "$$changed" ]; then \
+	@# setuptools may be replaced by one that still has pkg_resources (mmdet3d's
+	@# config bases need it); it is a build tool, not one of our pins
+	@changed="$$(comm -23 $@.before $@.after | grep -v '^setuptools==')"; if [ -n "$$changed" ]; then \
 		echo "install-mmdet3d changed pinned packages: $$changed"; exit 1; fi
 	rm -f $@.before $@.after
 	touch $@
