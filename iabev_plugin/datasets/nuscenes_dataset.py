@@ -47,6 +47,8 @@ class NuScenesTemporalDataset(BaseDataset):
     cam2img        (N, 4, 4) float64 camera -> original pixels
     lidar2cam      (N, 4, 4) float64 LiDAR(frame) -> camera; ``cam2lidar`` its
                    inverse
+    cam2ego        (N, 4, 4) float64 camera -> ego calibration (when the info
+                   has it; :class:`~.transforms.BEVDepthEgoFrame` needs it)
     lidar_path     absolute path of the LIDAR_TOP .pcd.bin
     lidar2ego, ego2global, lidar2global   (4, 4) float64
     gt_bboxes_3d   (M, 9) float64 ``(x, y, z, l, w, h, yaw, vx, vy)`` in the
@@ -157,6 +159,12 @@ class NuScenesTemporalDataset(BaseDataset):
             as_matrix(images[c]['lidar2cam'], (4, 4), f'{where} {c} lidar2cam')
             for c in self.cameras])
         rel_paths = [images[c]['img_path'] for c in self.cameras]
+        # camera -> ego calibration (BEVDepthEgoFrame); old infos may lack it
+        cam2ego = (np.stack([as_matrix(images[c]['cam2ego'], (4, 4),
+                                       f'{where} {c} cam2ego')
+                             for c in self.cameras])
+                   if all('cam2ego' in images[c] for c in self.cameras)
+                   else None)
 
         boxes, labels, tokens = [], [], []
         for inst in raw['instances']:
@@ -182,6 +190,7 @@ class NuScenesTemporalDataset(BaseDataset):
             cam2img=cam2img,
             lidar2cam=lidar2cam,
             cam2lidar=np.linalg.inv(lidar2cam),
+            **({} if cam2ego is None else dict(cam2ego=cam2ego)),
             lidar_path=self._abs(lidar['lidar_path']),
             lidar2ego=lidar2ego,
             ego2global=ego2global,

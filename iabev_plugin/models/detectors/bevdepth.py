@@ -38,6 +38,16 @@ class BEVDepth(BaseModel):
             (``torch.channels_last``); oneDNN's CPU convolutions, bfloat16
             ones above all, are faster in that layout.  Results are the same
             up to float rounding.
+        camera_params_frame: ``'own'``: the camera descriptor of frame f
+            uses f's ``cam2lidar``; ``'key'``: every frame uses frame T's,
+            as BEVDepth's DepthNet does (``base_lss_fpn.py:214-218``; with
+            :class:`~iabev_plugin.datasets.transforms.BEVDepthEgoFrame`
+            for official checkpoints).  The same within calibration time
+            offsets in our LiDAR frame.
+
+    A data sample whose metainfo has ``bev2lidar`` (4, 4) (set by
+    ``BEVDepthEgoFrame``) gets its predictions mapped by it after
+    ``inv(bda)``, into the LiDAR(T) frame the metric expects.
     """
 
     def __init__(self,
@@ -51,6 +61,7 @@ class BEVDepth(BaseModel):
                  num_frames: int = 2,
                  prev_frame_no_grad: bool = True,
                  channels_last: bool = False,
+                 camera_params_frame: str = 'own',
                  data_preprocessor: Optional[dict] = None,
                  init_cfg: Optional[dict] = None) -> None:
         super().__init__(data_preprocessor=data_preprocessor or
@@ -67,6 +78,10 @@ class BEVDepth(BaseModel):
         self.num_frames = num_frames
         self.prev_frame_no_grad = prev_frame_no_grad
         self.channels_last = channels_last
+        if camera_params_frame not in ('own', 'key'):
+            raise ValueError(f"BEVDepth.camera_params_frame: expected 'own' or "
+                             f"'key', got {camera_params_frame!r}")
+        self.camera_params_frame = camera_params_frame
         self._params_in_layout = False
 
     def _layout(self, x: torch.Tensor) -> torch.Tensor:
@@ -150,6 +165,8 @@ class BEVDepth(BaseModel):
         img_hw = tuple(imgs.shape[-2:])
         for frame in range(self.num_frames):
             geo = self.frame_geometry(geometry, frame)
+            if self.camera_params_frame == 'key':
+                geo['cam2lidar'] = geometry['cam2lidar'][:, 0]  # descriptor only
             with self._grad_context(frame):
                 out = self.frame_depth(frame, encoded, geometry, geo,
                                        data_samples, img_hw)
@@ -206,8 +223,11 @@ class BEVDepth(BaseModel):
         bda = inputs['geometry']['bda']
         for sample, pred, exp, aug in zip(data_samples, results, expected, bda):
             # Boxes leave the model in the un-augmented LiDAR(T) frame.
-            pred.bboxes_3d = transform_boxes(pred.bboxes_3d,
-                                             torch.linalg.inv(aug))
+            to_lidar = torch.linalg.inv(aug)
+            bev2lidar = sample.metainfo.get('bev2lidar')  # BEVDepthEgoFrame
+            if bev2lidar is not None:
+                to_lidar = to_lidar.new_tensor(bev2lidar) @ to_lidar
+            pred.bboxes_3d = transform_boxes(pred.bboxes_3d, to_lidar)
             sample.pred_instances_3d = pred
             sample.pred_depth = exp
         return data_samples
