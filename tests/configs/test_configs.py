@@ -21,6 +21,13 @@ BEVDEPTH_R50 = 'bevdepth/bevdepth_r50_2key_256x704_nus.py'
 # (IA-BEV config, its BEVDepth parent)
 IABEV_PAIRS = [
     (IABEV_R50, BEVDEPTH_R50),
+    # the main-results setup (Tables 1-2)
+    ('iabev/iabev_r50_2key_256x704_20e_cbgs_ema_nus.py',
+     'bevdepth/bevdepth_r50_2key_256x704_20e_cbgs_ema_nus.py'),
+    ('iabev/iabev_convnext-b_2key_512x1408_20e_cbgs_ema_nus.py',
+     'bevdepth/bevdepth_convnext-b_2key_512x1408_20e_cbgs_ema_nus.py'),
+    ('iabev/iabev_convnext-b_2key_640x1600_20e_cbgs_ema_nus.py',
+     'bevdepth/bevdepth_convnext-b_2key_640x1600_20e_cbgs_ema_nus.py'),
     ('iabev/iabev_r18_2key_synthetic_cpu.py',
      'bevdepth/bevdepth_r18_2key_synthetic_cpu.py'),
     ('tests/iabev_tiny_synthetic.py', 'tests/bevdepth_tiny_synthetic.py'),
@@ -138,7 +145,10 @@ def _without_instances(node):
 def _pipelines(cfg: Config) -> list:
     loaders = [cfg.get(f'{split}_dataloader')
                for split in ('train', 'val', 'test')]
-    return [loader.dataset.pipeline for loader in loaders if loader]
+    datasets = [loader.dataset for loader in loaders if loader]
+    # through the CBGS wrapper of the main-results configs
+    datasets = [ds.dataset if 'pipeline' not in ds else ds for ds in datasets]
+    return [ds.pipeline for ds in datasets]
 
 
 def _differing(a: dict, b: dict) -> set:
@@ -203,7 +213,7 @@ def test_r50_models_build_with_the_expected_parameter_counts(scope):
     assert type(bevdepth).__name__ == 'BEVDepth'
     assert type(iabev).__name__ == 'IABEV'
     n_bev, n_ia = _num_params(bevdepth), _num_params(iabev)
-    # BEVDepth R50 (no DCN in the depth net): 75.7 M parameters
+    # BEVDepth R50 (with the DCN in the depth net): 76.4 M parameters
     assert BEVDEPTH_R50_RANGE[0] < n_bev < BEVDEPTH_R50_RANGE[1], n_bev
     assert _num_params(bevdepth.img_backbone) == RESNET50_TRUNK
     # IA-BEV = BEVDepth + 6 SPM decoders + the stereo projection + the
@@ -252,8 +262,11 @@ def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
     assert list(cfg_ia.model.stereo.num_hypotheses[:2]) == [12, 20]   # L0, L1
 
 
-@pytest.mark.parametrize('rel', ['iabev/iabev_convnext-b_2key_512x1408_nus.py',
-                                 'iabev/iabev_convnext-b_2key_640x1600_nus.py'])
+@pytest.mark.parametrize('rel', [
+    'iabev/iabev_convnext-b_2key_512x1408_nus.py',
+    'iabev/iabev_convnext-b_2key_640x1600_nus.py',
+    'iabev/iabev_convnext-b_2key_512x1408_20e_cbgs_ema_nus.py',
+    'iabev/iabev_convnext-b_2key_640x1600_20e_cbgs_ema_nus.py'])
 def test_convnext_configs_use_the_r50_iabev_components(rel):
     ia, ref = _flat_config(rel), _flat_config(IABEV_R50)
     for prefix in ('model.depth_net', 'model.instance_parser', 'model.stereo',
