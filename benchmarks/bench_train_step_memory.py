@@ -246,6 +246,12 @@ def child(name: str, threads: int, steps: int, max_extra_steps: int,
     _reset_peak()
     import_kib = _status_kib('VmRSS')
     cfg = Config.fromfile(str(REPO / MODELS_TO_CONFIG[name]))
+    if cfg.optim_wrapper.type == 'AmpOptimWrapper' and \
+            not torch.cuda.is_available():
+        # the nuScenes configs default to fp16 AMP (GPU only): measure the
+        # float32 step on CPU, as before
+        cfg.optim_wrapper.type = 'OptimWrapper'
+        cfg.optim_wrapper.pop('dtype', None)
     with DefaultScope.overwrite_default_scope('iabev'):
         model = MODELS.build(cfg.model)
         model.train()
