@@ -247,8 +247,8 @@ def test_main_setup_differs_from_the_ablation_setup_only_in_schedule(main):
         _load(base).train_dataloader.dataset.to_dict()   # CBGS over the same
 
 
-def test_the_ema_and_cbgs_of_the_main_setup_build(synthetic_infos):
-    """EMAHook / CBGS resolve in our registries as the configs write them."""
+def test_the_hooks_of_the_main_setup_build():
+    """EMAHook resolves in our registry as the configs write it."""
     from mmengine.registry import DefaultScope
     from iabev_plugin.registry import HOOKS
     cfg = _load('bevdepth/bevdepth_r50_2key_256x704_20e_cbgs_ema_nus.py')

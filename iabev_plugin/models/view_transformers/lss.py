@@ -22,7 +22,8 @@ class LSSViewTransformer(BaseModule):
     Args:
         bev: grid ``dict(x=[min, max, cell], y=[...], z=[min, max, cell])`` in
             the BEV (augmented key-frame LiDAR) frame; z is collapsed.
-        depth_bins: ``[start, stop, step]``; points are lifted at bin centres.
+        depth_bins: ``[start, stop, step]``; points are lifted at bin centres
+            (lower edges with ``conventions='bevdepth_official'``).
         feat_stride: stride of the image features w.r.t. the augmented image.
         conventions: ``'iabev'`` (ours: bin centres, feature-cell-centre
             pixels, floored cells) or ``'bevdepth_official'`` (BEVDepth's own
