@@ -20,6 +20,7 @@ COMMANDS = (
     'evaluate',
     'demo',
     'ablate',
+    'diagnose_stereo',
 )
 
 
