@@ -36,7 +36,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..datasets.instances2d import convert_coco_files
+    from ..datasets.instance_files import convert_coco_files
     n = convert_coco_files(args.results, args.images, args.out, args.classes,
                            dict(args.category_map), args.skip_unknown, args.score_thr)
     print(f'{n} instances written to {args.out}')

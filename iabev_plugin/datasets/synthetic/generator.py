@@ -19,7 +19,7 @@ import numpy as np
 
 from ...structures.classes import NUSCENES_CLASSES
 from ...utils.io import atomic_write
-from ..instances2d import dump_instances2d
+from ..instance_files import dump_instances2d
 from . import rig as rig_mod
 from .camera import JPEG_QUALITY, part_corners, render_camera, shadow_raster
 from .catalog import CLASS_CATEGORY, visibility_token

@@ -9,7 +9,7 @@ from typing import Dict, List, Sequence
 import cv2
 import numpy as np
 
-from ..instances2d import encode_mask, mask_bbox
+from ..instance_files import encode_mask, mask_bbox
 
 # Detection probability: logistic in the visible area (as a fraction of the
 # image) and in distance.
@@ -58,7 +58,7 @@ def simulate_detections(instance: np.ndarray, classes_of: Sequence[str],
         classes: the classes the segmentor can output.
 
     Returns:
-        entries in the 2D instance file format (see ``instances2d``).
+        entries in the 2D instance file format (see ``datasets.instance_files``).
     """
     h, w = instance.shape
     out = []

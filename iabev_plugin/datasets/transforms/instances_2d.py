@@ -3,7 +3,7 @@
 Two sources:
 
 * ``'segmentor'``: a segmentor-output file (``docs/architecture.md``, "2D instance
-  file"), read through :func:`iabev_plugin.datasets.instances2d.load_instances2d`
+  file"), read through :func:`iabev_plugin.datasets.instance_files.load_instances2d`
   once per worker process;
 * ``'gt_projection'``: the GT 3D boxes projected into each camera, occlusion-aware
   (hulls rendered far-to-near, so a mask is the visible part of its box).
@@ -321,7 +321,7 @@ class LoadInstances2D(BaseTransform):
     # ------------------------------------------------------------ segmentor
     def _segmentor_table(self) -> Dict:
         if self._table is None:
-            from ..instances2d import load_instances2d
+            from ..instance_files import load_instances2d
             self._table = load_instances2d(self.file, self.classes)
         return self._table
 

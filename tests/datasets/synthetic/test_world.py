@@ -14,7 +14,7 @@ from nuscenes.utils.data_classes import Box, LidarPointCloud
 from nuscenes.utils.geometry_utils import points_in_box, transform_matrix
 from pyquaternion import Quaternion
 
-from iabev_plugin.datasets.instances2d import decode_mask, load_instances2d
+from iabev_plugin.datasets.instance_files import decode_mask, load_instances2d
 from iabev_plugin.datasets.synthetic import generator as gen
 from iabev_plugin.datasets.synthetic.lidar import LABEL_CLUTTER, LABEL_GROUND
 from iabev_plugin.structures.classes import CAMERA_NAMES, NUSCENES_CLASSES

@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from iabev_plugin.datasets.instances2d import dump_instances2d, encode_mask
+from iabev_plugin.datasets.instance_files import dump_instances2d, encode_mask
 from iabev_plugin.datasets.transforms import (BEVAug, ImageAug3D,
                                               LoadInstances2D,
                                               LoadMultiViewImages)
@@ -150,7 +150,7 @@ def test_segmentor_instances_warped_and_matched(make_results, tmp_path,
                                                 monkeypatch):
     r = prepared(make_results, seed=12)
     path, car_raw = _segmentor_file(tmp_path, r)
-    import iabev_plugin.datasets.instances2d as mod
+    import iabev_plugin.datasets.instance_files as mod
     calls = []
     real = mod.load_instances2d
     monkeypatch.setattr(mod, 'load_instances2d',

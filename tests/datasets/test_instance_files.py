@@ -7,7 +7,7 @@ import pytest
 from pycocotools import mask as mask_utils
 
 from iabev_plugin.commands import convert_instances, make_synthetic
-from iabev_plugin.datasets.instances2d import (FORMAT_NAME, convert_coco_files,
+from iabev_plugin.datasets.instance_files import (FORMAT_NAME, convert_coco_files,
                                                decode_mask, dump_instances2d, encode_mask,
                                                load_instances2d)
 from iabev_plugin.structures.classes import NUSCENES_CLASSES
