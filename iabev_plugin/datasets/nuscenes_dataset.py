@@ -22,8 +22,8 @@ def read_info_file(path: str) -> Dict[str, Any]:
     Returns ``{'metainfo': dict, 'data_list': list}``; raises
     FileNotFoundError / ValueError / KeyError naming ``path``.
     """
-    # Imported here so that the dataset module stays importable while the
-    # converter package is being (re)written; the import itself is not optional.
+    # Imported here: the converters package also loads the devkit converter
+    # (shapely, pyquaternion), which reading an info file does not need.
     from .converters.infos import load_infos
     return load_infos(path)
 

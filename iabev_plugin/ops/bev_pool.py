@@ -521,6 +521,11 @@ def geometry_key(*tensors: Tensor) -> str:
 class BEVPoolPlanCache:
     """LRU cache of :class:`BEVPoolPlan` for static camera geometry.
 
+    No model uses it: in training the voxel index changes every sample
+    (augmentation, ego motion); it exists for fixed-calibration inference and
+    export, where frame T's voxel index is the same every frame, so its plan
+    is built once (the "cached plan" timing of the README).
+
     ``get(voxel_index, num_voxels)`` looks a plan up by a cheap fingerprint
     of ``voxel_index`` and confirms a hit by an exact comparison, so it is
     always correct (cost ~ one pass over ``voxel_index`` instead of a plan

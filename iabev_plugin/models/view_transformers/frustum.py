@@ -1,6 +1,6 @@
 """Frustum geometry of Lift-Splat: where every (pixel, depth bin) lands in BEV.
 
-Frames and matrices follow docs/architecture.md ("camera geometry bundle"):
+Frames and matrices follow docs/architecture.md ("Camera geometry"):
 a feature cell centre ``(u', v')`` of the *augmented* image at depth ``d`` is
 taken back through ``inv(img_aug)`` to original pixels, un-projected with
 ``inv(cam2img)``, moved to the frame's LiDAR frame by ``cam2lidar``, to the key
