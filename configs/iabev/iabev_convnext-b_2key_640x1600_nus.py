@@ -12,29 +12,22 @@ _base_ = [
     '../_base_/schedules/adamw_24e.py',
     '../_base_/default_runtime.py',
 ]
+import runpy  # noqa: E402  (the IA-BEV delta, below)
+
+# The IA-BEV delta (../_base_/models/iabev.py) on BEVDepth with a ConvNeXt-B
+# and the deformable conv in its DepthNet (as the nuScenes R50 config).
+__iabev = runpy.run_path('{{ fileDirname }}/../_base_/models/iabev.py')
 stereo_channels = 64
-model = dict(
-    type='IABEV',
+model = __iabev['iabev_model'](
+    _base_, stereo_channels=stereo_channels,
+    shared_depth_net=dict(**_base_.model.depth_net, use_dcn=True,
+                          dcn_groups=4),
     img_backbone=dict(_delete_=True, type='ConvNeXt', arch='base',
                       out_indices=(0, 1, 2, 3), drop_path_rate=0.2,
                       init_cfg=dict(
                           type='Pretrained',
                           checkpoint='checkpoints/convnext_base-6075fbad.pth')),
-    img_neck=dict(in_channels=[128, 256, 512, 1024], return_stereo_feat=True,
-                  stereo_in_index=0, stereo_channels=stereo_channels),
-    depth_net=dict(_delete_=True, type='StructuralPriorsDepthNet',
-                   depth_net=dict(**_base_.model.depth_net, use_dcn=True,
-                                  dcn_groups=4),
-                   num_groups=6,
-                   decoder_mode='category', use_box_embedding=True),
-    instance_parser=dict(type='InstanceParser', stride={{_base_.feat_stride}},
-                         score_thr=0.3),
-    stereo=dict(type='SelfBoostingStereo', in_channels=stereo_channels,
-                depth_bins={{_base_.depth_bins}}, rounds=2,
-                num_hypotheses=[12, 20, 20], sigma_thr=1.0),
-    instance_depth_loss=dict(type='InstanceDepthLoss',
-                             depth_bins={{_base_.depth_bins}},
-                             loss_abs_weight=0.5, loss_rel_weight=2.0),
+    img_neck=dict(in_channels=[128, 256, 512, 1024]),
     bbox_head=dict(train_cfg=dict(code_weights=[1.0] * 10)),
 )
 train_dataloader = dict(batch_size=2)

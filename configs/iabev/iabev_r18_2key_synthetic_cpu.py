@@ -33,21 +33,10 @@ test_pipeline = (_base_.test_pipeline[:-1] + [instances2d]
 train_dataloader = dict(dataset=dict(pipeline=train_pipeline))
 val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
 test_dataloader = val_dataloader
-model = dict(
-    type='IABEV',
-    img_neck=dict(return_stereo_feat=True, stereo_in_index=0,
-                  stereo_channels=stereo_channels),
-    depth_net=dict(_delete_=True, type='StructuralPriorsDepthNet',
-                   depth_net={{_base_.model.depth_net}},
-                   num_groups=6, decoder_mode='category',
-                   use_box_embedding=True),
-    instance_parser=dict(type='InstanceParser', stride={{_base_.feat_stride}},
-                         score_thr=0.3),
-    stereo=dict(type='SelfBoostingStereo', in_channels=stereo_channels,
-                depth_bins={{_base_.depth_bins}}, rounds=2,
-                num_hypotheses=[12, 20, 20], sigma_thr=1.0,
-                num_groups=4, conv_channels=[8, 8]),
-    instance_depth_loss=dict(type='InstanceDepthLoss',
-                             depth_bins={{_base_.depth_bins}},
-                             loss_abs_weight=0.5, loss_rel_weight=2.0),
-)
+# The IA-BEV delta (../_base_/models/iabev.py) at the CPU widths.
+import runpy  # noqa: E402
+
+__iabev = runpy.run_path('{{ fileDirname }}/../_base_/models/iabev.py')
+model = __iabev['iabev_model'](
+    _base_, stereo_channels=stereo_channels,
+    stereo=dict(num_groups=4, conv_channels=[8, 8]))

@@ -1,3 +1,3 @@
 # Table 5: SBL with 3 round(s) (0 = no stereo; the paper's default is 2).
 _base_ = ['./iabev_r50_sbl_only.py']
-model = dict(stereo=dict(rounds=3))
+model = dict(stereo=dict(rounds=3, num_hypotheses=[12, 20, 20]))   # one count per round
