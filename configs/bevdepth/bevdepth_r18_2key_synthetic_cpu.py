@@ -19,25 +19,14 @@ bev_channels = context_channels * 2
 # The world is rendered at the input size: augment around scale 1.
 ida_aug_conf = dict(final_dim=input_size, resize_lim=(0.94, 1.1),
                     bot_pct_lim=(0.0, 0.0), rot_lim=(-5.4, 5.4), rand_flip=True)
-bda_aug_conf = dict(rot_lim=(-22.5, 22.5), scale_lim=(0.95, 1.05),
-                    flip_dx_ratio=0.5, flip_dy_ratio=0.5)
-# BEVDepth uses no 2D instances: its pipelines load none (IA-BEV's add them).
-train_pipeline = [
-    dict(type='iabev.LoadMultiViewImages'),
-    dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
-    dict(type='iabev.ImageAug3D', **ida_aug_conf),
-    dict(type='iabev.BEVAug', **bda_aug_conf),
-    dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
-    dict(type='iabev.PackTemporalInputs'),
-]
-test_pipeline = [
-    dict(type='iabev.LoadMultiViewImages'),
-    dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
-    dict(type='iabev.ImageAug3D', **ida_aug_conf, test_mode=True),
-    dict(type='iabev.BEVAug', **bda_aug_conf, test_mode=True),
-    dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
-    dict(type='iabev.PackTemporalInputs'),
-]
+# The base pipelines with this ImageAug3D and without LoadInstances2D:
+# BEVDepth uses no 2D instances (IA-BEV's configs add them).
+train_pipeline = [dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D' else t
+                  for t in _base_.train_pipeline
+                  if t.type != 'iabev.LoadInstances2D']
+test_pipeline = [dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D' else t
+                 for t in _base_.test_pipeline
+                 if t.type != 'iabev.LoadInstances2D']
 # Data in the main process: on 2 cores a loader worker competes with the
 # training threads (0.41 vs 0.47 s per iteration measured; the cached
 # instances make the pipeline cheap).

@@ -38,28 +38,18 @@ bev_neck_channels = 8                  # 4 levels -> 32 channels
 # The tests' world is 96x176: resize around the test-time factor (160/176).
 ida_aug_conf = dict(final_dim=input_size, resize_lim=(0.91, 1.0),
                     bot_pct_lim=(0.0, 0.0), rot_lim=(-5.4, 5.4), rand_flip=True)
-bda_aug_conf = dict(rot_lim=(-22.5, 22.5), scale_lim=(0.95, 1.05),
-                    flip_dx_ratio=0.5, flip_dy_ratio=0.5)
 instances2d = dict(source='segmentor', file='instances2d/segmentor.json',
                    data_root=data_root, classes=class_names)
-train_pipeline = [
-    dict(type='iabev.LoadMultiViewImages'),
-    dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
-    dict(type='iabev.ImageAug3D', **ida_aug_conf),
-    dict(type='iabev.BEVAug', **bda_aug_conf),
-    dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
-    dict(type='iabev.LoadInstances2D', **instances2d),
-    dict(type='iabev.PackTemporalInputs'),
-]
-test_pipeline = [
-    dict(type='iabev.LoadMultiViewImages'),
-    dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
-    dict(type='iabev.ImageAug3D', **ida_aug_conf, test_mode=True),
-    dict(type='iabev.BEVAug', **bda_aug_conf, test_mode=True),
-    dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
-    dict(type='iabev.LoadInstances2D', **instances2d),
-    dict(type='iabev.PackTemporalInputs'),
-]
+# The parent's pipelines with this ImageAug3D and the 2D instances before
+# packing (the IA-BEV tests read them; BEVDepth ignores them).
+train_pipeline = ([dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D'
+                   else t for t in _base_.train_pipeline[:-1]]
+                  + [dict(type='iabev.LoadInstances2D', **instances2d)]
+                  + _base_.train_pipeline[-1:])
+test_pipeline = ([dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D'
+                  else t for t in _base_.test_pipeline[:-1]]
+                 + [dict(type='iabev.LoadInstances2D', **instances2d)]
+                 + _base_.test_pipeline[-1:])
 train_dataloader = dict(
     batch_size=1, num_workers=0, persistent_workers=False,
     dataset=dict(data_root=data_root,

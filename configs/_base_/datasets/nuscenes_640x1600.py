@@ -5,31 +5,16 @@
 _base_ = ['./nuscenes.py']
 
 input_size = (640, 1600)
-ida_aug_conf = dict(final_dim=input_size, resize_lim=(0.772, 1.10),
-                    bot_pct_lim=(0.0, 0.0), rot_lim=(-5.4, 5.4), rand_flip=True)
-bda_aug_conf = dict(rot_lim=(-22.5, 22.5), scale_lim=(0.95, 1.05),
-                    flip_dx_ratio=0.5, flip_dy_ratio=0.5)
-instances2d = dict(source={{_base_.instances2d_source}},
-                   file={{_base_.instances2d_file}},
-                   data_root={{_base_.data_root}}, classes={{_base_.class_names}})
-train_pipeline = [
-    dict(type='iabev.LoadMultiViewImages'),
-    dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
-    dict(type='iabev.ImageAug3D', **ida_aug_conf),
-    dict(type='iabev.BEVAug', **bda_aug_conf),
-    dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
-    dict(type='iabev.LoadInstances2D', **instances2d),
-    dict(type='iabev.PackTemporalInputs'),
-]
-test_pipeline = [
-    dict(type='iabev.LoadMultiViewImages'),
-    dict(type='iabev.LoadLidarPoints', load_dim=5, use_dims=(0, 1, 2, 3, 4)),
-    dict(type='iabev.ImageAug3D', **ida_aug_conf, test_mode=True),
-    dict(type='iabev.BEVAug', **bda_aug_conf, test_mode=True),
-    dict(type='iabev.PointsToDepthMaps', min_depth=1.0),
-    dict(type='iabev.LoadInstances2D', **instances2d),
-    dict(type='iabev.PackTemporalInputs'),
-]
+# merged into the base's ida_aug_conf (the other values are BEVDepth's)
+ida_aug_conf = dict(final_dim=input_size, resize_lim=(0.772, 1.10))
+# The base pipelines with this ImageAug3D (its other steps are shared).
+train_pipeline = [dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D' else t
+                  for t in _base_.train_pipeline]
+test_pipeline = [dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D' else t
+                 for t in _base_.test_pipeline]
+train_dataset = dict(pipeline=train_pipeline)
+cbgs_train_dataset = dict(dataset=dict(pipeline=train_pipeline))
+val_dataset = dict(pipeline=test_pipeline)
 train_dataloader = dict(dataset=dict(pipeline=train_pipeline))
 val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
 test_dataloader = val_dataloader

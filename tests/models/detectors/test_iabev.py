@@ -445,6 +445,7 @@ def test_ablation_switches_run_on_the_tiny_model(tiny_cfg, samples, scope,
         cfg.stereo = None
     else:
         cfg.stereo.rounds = row.stereo.rounds
+        cfg.stereo.num_hypotheses = row.stereo.num_hypotheses   # one per round
     if row.instance_depth_loss is None:
         cfg.instance_depth_loss = None
     else:
