@@ -233,7 +233,8 @@ class SelfBoostingStereo(BaseModule):
         in_channels: C_f of the stereo features of both frames.
         depth_bins: ``[start, stop, step]`` of the D predefined depth bins.
         rounds: iterations (Table 5: 0 = off, 1, 2 (paper), 3).
-        num_hypotheses: L_r per round (paper: L0 = 12, L1 = 20).
+        num_hypotheses: L_r per round (paper: L0 = 12, L1 = 20); at least
+            ``rounds`` counts (the default holds ``MAX_ROUNDS`` of them).
         sigma_thr: a pixel whose matching std (m) is below this is done.
         range_sigmas: half-width of the next round's range in sigmas (3).
         min_half_range: lower bound of that half-width (m); default the bin
