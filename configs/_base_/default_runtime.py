@@ -9,7 +9,10 @@ default_hooks = dict(
     sampler_seed=dict(type='DistSamplerSeedHook'),
 )
 # Dropout etc. draw per-iteration seeds, so `--resume` reproduces a run.
-custom_hooks = [dict(type='IterationSeedHook')]
+custom_hooks = [dict(type='IterationSeedHook'),
+                # a NaN / inf loss or gradient skips the step; more than
+                # max_skipped_steps such iterations stop the run
+                dict(type='NonFiniteGuardHook', max_skipped_steps=3)]
 env_cfg = dict(cudnn_benchmark=False,
                mp_cfg=dict(mp_start_method='fork', opencv_num_threads=0),
                dist_cfg=dict(backend='nccl'))

@@ -41,12 +41,27 @@ def ensure_synthetic_dataset(data_root: str, num_scenes: int,
     from iabev_plugin.datasets.converters import create_nuscenes_infos
     from iabev_plugin.datasets.synthetic import make_synthetic_world
 
-    root = Path(data_root)
+    from iabev_plugin.utils.validation import check_output_dir, read_json
+
+    root = check_output_dir(data_root, '--data-root')
     version = 'v1.0-trainval'
-    if not (root / 'synthetic_world.json').is_file():
+    if (root / 'synthetic_world.json').is_file():
+        meta = read_json(root / 'synthetic_world.json', 'synthetic world file')
+        wanted = dict(num_scenes=num_scenes, samples_per_scene=samples_per_scene,
+                      image_size=[int(v) for v in image_size], seed=seed)
+        differ = {k: (meta.get(k), v) for k, v in wanted.items()
+                  if not isinstance(meta, dict) or meta.get(k) != v}
+        if differ:
+            shown = ', '.join(f'{k} {a} (asked for {b})'
+                              for k, (a, b) in differ.items())
+            raise ValueError(
+                f'--data-root {root} holds a synthetic world of other '
+                f'parameters: {shown}; pick another --data-root, or re-render '
+                'it with `iabev make-synthetic --overwrite`')
+    else:
         if root.exists() and any(root.iterdir()):
-            raise FileExistsError(
-                f'{root} exists but holds no synthetic world '
+            raise ValueError(
+                f'--data-root {root} exists but holds no synthetic world '
                 '(synthetic_world.json); pick another --data-root')
         print(f'[demo] rendering the synthetic world into {root} ...', flush=True)
         make_synthetic_world(root, num_scenes=num_scenes,
@@ -144,16 +159,14 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
                        cfg_options: Optional[Dict[str, Any]] = None
                        ) -> Dict[str, Any]:
     """Train ``config`` on the synthetic world, test it, draw; the summary."""
-    from mmengine.runner import Runner
-
-    from iabev_plugin.commands._config import load_config
+    from iabev_plugin.commands._config import build_runner, load_config
 
     t_start = time.time()
     cfg = load_config(config, cfg_options, work_dir)
     set_data_root(cfg, cfg.get('data_root', data_root), data_root)
     # Evaluate once, after training (the test pass below), not twice.
     cfg.train_cfg.val_interval = cfg.train_cfg.max_iters + 1
-    runner = Runner.from_cfg(cfg)
+    runner = build_runner(cfg)
     runner.train()
     t_train = time.time()
     metrics = runner.test()
@@ -201,6 +214,12 @@ def run_demo(work_dir: str = 'work_dirs/demo',
     the same training time), into ``work_dir/baseline``, and both are
     printed side by side.
     """
+    from iabev_plugin.utils.validation import check_input_file, check_output_dir
+
+    # Bad paths fail now, not after minutes of rendering.
+    check_output_dir(work_dir, '--work-dir')
+    for cfg_file in (config, baseline_config) if compare else (config,):
+        check_input_file(cfg_file, 'config file')
     t_start = time.time()
     ensure_synthetic_dataset(data_root, num_scenes, samples_per_scene,
                              image_size, seed, progress)

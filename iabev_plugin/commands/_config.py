@@ -1,12 +1,27 @@
 """Loading a config for the train / test / browse commands."""
 from __future__ import annotations
 
+import argparse
+import ast
 import difflib
 import inspect
 import os.path as osp
 from typing import Any, Dict, Optional, Set
 
-from mmengine.config import Config
+from mmengine.config import Config, DictAction
+
+
+class CfgOptionsAction(DictAction):
+    """mmengine's ``DictAction`` that refuses an item without ``=`` with a
+    usage error naming it (mmengine raises a bare ``ValueError``)."""
+
+    def __call__(self, parser: argparse.ArgumentParser,
+                 namespace: argparse.Namespace, values, option_string=None):
+        for item in values or []:
+            if '=' not in item or item.startswith('='):
+                parser.error(f'{option_string or self.dest}: expected '
+                             f'KEY=VALUE, got {item!r}')
+        super().__call__(parser, namespace, values, option_string)
 
 
 def _flatten(cfg: Any, prefix: str = '') -> Dict[str, Any]:
@@ -81,9 +96,9 @@ def check_overrides(cfg: Config, options: Optional[Dict[str, Any]]) -> None:
 def load_config(path: str, options: Optional[Dict[str, Any]] = None,
                 work_dir: Optional[str] = None) -> Config:
     """Read a config file, apply checked overrides and pick the work dir."""
-    if not osp.isfile(path):
-        raise FileNotFoundError(f'config file {path!r} does not exist')
-    cfg = Config.fromfile(path)
+    from iabev_plugin.utils.validation import check_input_file
+    check_input_file(path, 'config file')
+    cfg = read_config(path)
     check_overrides(cfg, options)
     if options:
         cfg.merge_from_dict(options)
@@ -94,6 +109,66 @@ def load_config(path: str, options: Optional[Dict[str, Any]] = None,
     return cfg
 
 
+def read_config(path: str) -> Config:
+    """``Config.fromfile`` whose failures name the config file: a syntax
+    error (with its line), a missing ``_base_`` file, a name the file does
+    not define, ... (mmengine reports some as ``"<unknown>", line 2``)."""
+    try:
+        return Config.fromfile(path)
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f'config {path}: {err}') from err
+    except SyntaxError as err:
+        # mmengine passes ast's error on as '"<unknown>", line 2'; say which
+        # file (the config itself, or else one of its _base_ files).
+        cause = err.__context__ if isinstance(err.__context__, SyntaxError) \
+            else err
+        try:
+            with open(path, encoding='utf-8') as f:
+                ast.parse(f.read())
+            where = f'a _base_ file of config {path}'
+        except SyntaxError:
+            where = f'config {path}'
+        line = f', line {cause.lineno}' if cause.lineno else ''
+        raise ValueError(f'{where}{line}: syntax error: '
+                         f'{cause.msg or err}') from err
+    except Exception as err:   # NameError, ImportError, a bad _base_, ...
+        raise ValueError(f'config {path} cannot be read: '
+                         f'{type(err).__name__}: {err}') from err
+
+
+def check_train_schedule(cfg: Config) -> None:
+    """The numbers that decide what training does: ``train_cfg.max_iters`` /
+    ``max_epochs`` / ``val_interval`` positive integers (mmengine runs zero
+    iterations for -1 and exits 0, and reports ``abc`` without the key), the
+    learning rate a finite number >= 0.
+
+    Raises:
+        ValueError: naming the key and the value.
+    """
+    from iabev_plugin.utils.validation import check_number
+    train_cfg = cfg.get('train_cfg') or {}
+    for key in ('max_iters', 'max_epochs', 'val_interval', 'val_begin'):
+        if key not in train_cfg:
+            continue
+        value = train_cfg[key]
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ValueError(f'train_cfg.{key}: expected a positive integer, '
+                             f'got {value!r}')
+    optimizer = (cfg.get('optim_wrapper') or {}).get('optimizer') or {}
+    if 'lr' in optimizer:
+        check_number(optimizer['lr'], 'optim_wrapper.optimizer.lr', low=0.0)
+
+
+def ensure_guard_hook(cfg: Config) -> None:
+    """Add ``NonFiniteGuardHook`` (default arguments) to a config whose
+    ``custom_hooks`` lack it, so that no run trains on after a NaN loss."""
+    hooks = list(cfg.get('custom_hooks') or [])
+    names = {h.get('type') for h in hooks if isinstance(h, dict)}
+    if not names & {'NonFiniteGuardHook', 'iabev.NonFiniteGuardHook'}:
+        hooks.append(dict(type='iabev.NonFiniteGuardHook'))
+        cfg.custom_hooks = hooks
+
+
 # What Python says when a constructor is called with arguments it does not
 # take / without ones it needs: in a Runner build, that is a config mistake.
 _ARGUMENT_ERRORS = ('unexpected keyword argument', 'required positional argument',
@@ -101,11 +176,17 @@ _ARGUMENT_ERRORS = ('unexpected keyword argument', 'required positional argument
 
 
 def build_runner(cfg: Config):
-    """``Runner.from_cfg`` that reports a wrong module argument in the config
-    (a typo such as ``mid_chanels``) as a KeyError naming it."""
-    from mmengine.runner import Runner
+    """:class:`~iabev_plugin.engine.CheckedRunner` of a config: checked
+    checkpoint loading (``cfg.load_strict``, default True), the non-finite
+    loss guard, the work dir checked, and a wrong module argument in the
+    config (a typo such as ``mid_chanels``) reported as a KeyError naming
+    it."""
+    from iabev_plugin.engine.runner import CheckedRunner
+    from iabev_plugin.utils.validation import check_output_dir
+    check_output_dir(cfg.work_dir, 'work dir')
+    ensure_guard_hook(cfg)
     try:
-        return Runner.from_cfg(cfg)
+        return CheckedRunner.from_cfg(cfg)
     except TypeError as err:
         if any(pattern in str(err) for pattern in _ARGUMENT_ERRORS):
             raise KeyError(f'config: {err}') from err

@@ -13,7 +13,8 @@ import copy
 from typing import Any, Dict, Optional, Sequence, Tuple
 
 import numpy as np
-from mmengine.config import DictAction
+
+from ._config import CfgOptionsAction
 
 # BEV extent (x_min, y_min, x_max, y_max) when the config has no ``bev`` grid.
 DEFAULT_BEV_RANGE = (-51.2, -51.2, 51.2, 51.2)
@@ -21,6 +22,7 @@ SIDE_GAP = 8          # pixels between the camera mosaic and the BEV
 MIN_BEV_PIXELS = 400  # the BEV is as tall as the camera rows, at least this
 HEADER_HEIGHT = 34    # title strip over the whole picture
 HEADER_TEXT_SCALE = 0.6
+IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg')
 
 
 def add_parser(sub) -> None:
@@ -37,7 +39,7 @@ def add_parser(sub) -> None:
     p.add_argument('--scale', type=float, default=1.0,
                    help='size of the camera tiles relative to the pipeline '
                    'images (default 1)')
-    p.add_argument('--cfg-options', nargs='+', action=DictAction,
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction,
                    help='override config keys, e.g. '
                    'train_dataloader.dataset.data_root=data/x')
     p.set_defaults(func=run)
@@ -50,9 +52,14 @@ def run(args: argparse.Namespace) -> int:
     from ..visualization import save_image
     from ._config import load_config
 
-    if args.scale <= 0:
+    from ..utils.validation import check_output_file
+    if not args.scale > 0:   # NaN included
         raise ValueError(f'--scale: expected a positive number, got '
                          f'{args.scale}')
+    out = check_output_file(args.out, '--out')
+    if out.suffix.lower() not in IMAGE_SUFFIXES:
+        raise ValueError(f'--out {out}: expected a picture file name ending '
+                         f'in one of {list(IMAGE_SUFFIXES)}')
     cfg = load_config(args.config, args.cfg_options)
     init_default_scope(cfg.get('default_scope', 'iabev'))
     key = f'{args.split}_dataloader'

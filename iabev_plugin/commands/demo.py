@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from mmengine.config import DictAction
+from ._config import CfgOptionsAction
 
 
 def add_parser(sub) -> None:
@@ -19,7 +19,7 @@ def add_parser(sub) -> None:
     p.add_argument('--image-size', type=int, nargs=2, metavar=('H', 'W'),
                    default=list(DEFAULT_WORLD['image_size']))
     p.add_argument('--seed', type=int, default=DEFAULT_WORLD['seed'])
-    p.add_argument('--cfg-options', nargs='+', action=DictAction)
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.add_argument('--compare', action='store_true',
                    help='also train the BEVDepth baseline (same data, seed and '
                    '--cfg-options; its own config\'s schedule) and print both '

@@ -48,14 +48,24 @@ def evaluate_file(results_json: str, infos: str, out_dir: str) -> dict:
 
 def evaluate_file_devkit(results_json: str, data_root: str, version: str,
                          eval_set: str, out_dir: str) -> dict:
-    """Devkit backend; its output files are moved into ``out_dir`` whole."""
-    if not os.path.isfile(results_json):
-        raise FileNotFoundError(f'results file {results_json} does not exist')
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out) as tmp:
+    """Devkit backend; its output files are moved into ``out_dir`` whole.
+
+    The devkit writes into a temporary folder next to ``out_dir``; ``out_dir``
+    is created only once the evaluation succeeded (a refused results file
+    leaves nothing behind).
+    """
+    from iabev_plugin.utils.validation import (check_input_file,
+                                               check_output_dir)
+    from iabev_plugin.evaluation.nuscenes_format import load_results_json
+    check_input_file(results_json, 'results file')
+    load_results_json(results_json)     # its layout, with the file named
+    out = check_output_dir(out_dir, '--out')
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=out.parent,
+                                     prefix=f'.{out.name}.devkit-') as tmp:
         summary = run_devkit_eval(results_json, data_root, version, eval_set,
                                   tmp)
+        out.mkdir(exist_ok=True)
         for name in (SUMMARY_FILE, DETAILS_FILE):
             os.replace(os.path.join(tmp, name), out / name)
     return summary
@@ -63,6 +73,8 @@ def evaluate_file_devkit(results_json: str, data_root: str, version: str,
 
 def _run(args: argparse.Namespace) -> int:
     from iabev_plugin.evaluation.nuscenes_eval import format_summary_table
+    from iabev_plugin.utils.validation import check_output_dir
+    check_output_dir(args.out, '--out')
     if args.backend == 'numpy':
         if args.infos is None:
             raise ValueError('--infos INFOS_PKL is required with the numpy '

@@ -2,9 +2,9 @@
 from __future__ import annotations
 
 import argparse
-import os.path as osp
 
-from mmengine.config import DictAction
+from ._config import CfgOptionsAction
+from .train import add_strict_argument
 
 
 def add_parser(sub) -> None:
@@ -12,21 +12,24 @@ def add_parser(sub) -> None:
     p.add_argument('config')
     p.add_argument('checkpoint')
     p.add_argument('--work-dir')
-    p.add_argument('--cfg-options', nargs='+', action=DictAction)
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.add_argument('--launcher', choices=['none', 'pytorch', 'slurm', 'mpi'],
                    default='none')
+    add_strict_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     from ..engine.distributed import prepare_cpu_distributed
+    from ..utils.validation import check_input_file, check_output_dir
     from ._config import build_runner, load_config
 
-    if not osp.isfile(args.checkpoint):
-        raise FileNotFoundError(f'checkpoint {args.checkpoint!r} does not exist')
+    check_input_file(args.checkpoint, 'checkpoint')
     cfg = load_config(args.config, args.cfg_options, args.work_dir)
+    check_output_dir(cfg.work_dir, 'work dir')
     cfg.launcher = args.launcher
+    cfg.load_strict = args.strict
     prepare_cpu_distributed(cfg)  # torchrun on a CPU-only machine (gloo)
     cfg.load_from = args.checkpoint
     runner = build_runner(cfg)

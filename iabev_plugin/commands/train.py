@@ -5,7 +5,7 @@ import argparse
 import os.path as osp
 from typing import Optional
 
-from mmengine.config import DictAction
+from ._config import CfgOptionsAction
 
 
 def add_parser(sub) -> None:
@@ -17,11 +17,23 @@ def add_parser(sub) -> None:
                    help='resume from CKPT, or from the latest checkpoint in '
                    'the work dir when no path is given')
     p.add_argument('--amp', action='store_true', help='mixed precision')
-    p.add_argument('--cfg-options', nargs='+', action=DictAction,
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction,
                    help='override config keys, e.g. train_cfg.max_iters=10')
     p.add_argument('--launcher', choices=['none', 'pytorch', 'slurm', 'mpi'],
                    default='none', help='distributed launcher (torchrun: pytorch)')
+    add_strict_argument(p)
     p.set_defaults(func=run)
+
+
+def add_strict_argument(p) -> None:
+    """``--strict`` (default) / ``--no-strict`` (alias ``--allow-partial``)."""
+    p.add_argument('--strict', action=argparse.BooleanOptionalAction,
+                   default=True,
+                   help='a checkpoint (load_from, --resume, test) whose keys '
+                   'differ from the model\'s is an error (default); '
+                   '--no-strict loads the matching weights and warns')
+    p.add_argument('--allow-partial', dest='strict', action='store_false',
+                   help='the same as --no-strict')
 
 
 def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
@@ -40,23 +52,50 @@ def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
         wrapper.dtype = 'bfloat16'
 
 
+def latest_checkpoint(work_dir: str) -> str:
+    """The checkpoint ``--resume`` (no path) continues from: the one the work
+    dir's ``last_checkpoint`` names.
+
+    Raises:
+        FileNotFoundError: no checkpoint there (mmengine would log "resumed
+            from None" and train from scratch), or ``last_checkpoint`` names
+            a file that is gone.
+    """
+    from mmengine.runner.checkpoint import find_latest_checkpoint
+    latest = find_latest_checkpoint(work_dir) if osp.isdir(work_dir) else None
+    if not latest:
+        raise FileNotFoundError(
+            f'--resume: no checkpoint to resume from in work dir {work_dir} '
+            '(no last_checkpoint file); pass --resume CKPT, or train without '
+            '--resume to start from scratch')
+    if not osp.isfile(latest):
+        raise FileNotFoundError(
+            f'--resume: {osp.join(work_dir, "last_checkpoint")} names '
+            f'checkpoint {latest}, which does not exist')
+    return latest
+
+
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
     from ..engine.distributed import prepare_cpu_distributed
-    from ._config import build_runner, load_config
+    from ..utils.validation import check_input_file, check_output_dir
+    from ._config import build_runner, check_train_schedule, load_config
 
     cfg = load_config(args.config, args.cfg_options, args.work_dir)
+    check_output_dir(cfg.work_dir, 'work dir')
+    check_train_schedule(cfg)
     cfg.launcher = args.launcher
+    cfg.load_strict = args.strict
     prepare_cpu_distributed(cfg)  # torchrun on a CPU-only machine (gloo)
     if args.amp:
         apply_amp(cfg)
     if args.resume == 'auto':
-        cfg.resume, cfg.load_from = True, None
+        cfg.resume, cfg.load_from = True, latest_checkpoint(cfg.work_dir)
     elif args.resume is not None:
-        if not osp.isfile(args.resume):
-            raise FileNotFoundError(f'--resume: checkpoint {args.resume!r} '
-                                    'does not exist')
+        check_input_file(args.resume, '--resume: checkpoint')
         cfg.resume, cfg.load_from = True, args.resume
+    elif cfg.get('load_from'):
+        check_input_file(cfg.load_from, 'load_from: checkpoint')
     runner = build_runner(cfg)
     runner.train()
     return 0

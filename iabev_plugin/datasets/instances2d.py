@@ -17,6 +17,8 @@ from pycocotools import mask as mask_utils
 
 from ..structures.classes import NUSCENES_CLASSES
 from ..utils.io import atomic_write
+from ..utils.validation import (check_number, check_output_file, check_rle,
+                                read_json)
 
 PathLike = Union[str, os.PathLike]
 FORMAT_NAME = 'iabev-instances2d'
@@ -50,6 +52,12 @@ def mask_bbox(mask: np.ndarray) -> List[float]:
 
 
 def _check_entry(entry: Mapping, classes: Sequence[str], where: str) -> None:
+    """One instance entry: keys, category, finite score in [0, 1], finite
+    bbox, and an RLE mask whose runs cover its size exactly (checked on
+    write and on read; ``where`` names the file, image and instance)."""
+    if not isinstance(entry, Mapping):
+        raise ValueError(f'{where}: an instance entry must be a dict, got '
+                         f'{type(entry).__name__}')
     missing = [k for k in ENTRY_KEYS if k not in entry]
     if missing:
         raise ValueError(f'{where}: instance entry lacks keys {missing}; '
@@ -57,22 +65,25 @@ def _check_entry(entry: Mapping, classes: Sequence[str], where: str) -> None:
     if entry['category'] not in classes:
         raise ValueError(f'{where}: unknown category {entry["category"]!r}; '
                          f'expected one of {list(classes)}')
-    seg = entry['segmentation']
-    if not isinstance(seg, Mapping) or 'size' not in seg or 'counts' not in seg:
-        raise ValueError(f'{where}: segmentation must be a COCO RLE dict with '
-                         f"'size' and 'counts', got {type(seg).__name__}")
-    if len(entry['bbox']) != 4:
-        raise ValueError(f'{where}: bbox must be [x1, y1, x2, y2], got {entry["bbox"]}')
+    check_number(entry['score'], f'{where}: score', 0.0, 1.0)
+    bbox = entry['bbox']
+    if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
+        raise ValueError(f'{where}: bbox must be [x1, y1, x2, y2], got {bbox}')
+    for v in bbox:
+        check_number(v, f'{where}: bbox {list(bbox)}')
+    check_rle(entry['segmentation'], where)
 
 
 def dump_instances2d(images: Mapping[str, Sequence[Mapping]], path: PathLike,
                      classes: Sequence[str] = NUSCENES_CLASSES) -> None:
     """Write a 2D instance file atomically (entries are validated first)."""
+    check_output_file(path, '2D instance file')
     out = {}
     for img, entries in images.items():
         rows = []
         for i, e in enumerate(entries):
-            _check_entry(e, classes, f'{path}: images[{img!r}][{i}]')
+            _check_entry(e, classes, f'{path} (being written): '
+                                     f'images[{img!r}][{i}]')
             rows.append({'category': e['category'], 'score': round(float(e['score']), 4),
                          'bbox': [round(float(v), 2) for v in e['bbox']],
                          'segmentation': {'size': [int(v) for v in e['segmentation']['size']],
@@ -103,10 +114,7 @@ def load_instances2d(path: PathLike, classes: Sequence[str] = NUSCENES_CLASSES
             category not in ``classes`` (the message names file and class).
     """
     path = os.fspath(path)
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f'2D instance file not found: {path}')
-    with open(path) as f:
-        doc = json.load(f)
+    doc = read_json(path, '2D instance file')
     if not isinstance(doc, dict) or doc.get('format') != FORMAT_NAME:
         got = doc.get('format') if isinstance(doc, dict) else type(doc).__name__
         raise ValueError(f'{path}: not a 2D instance file: format is {got!r}, '
@@ -120,6 +128,9 @@ def load_instances2d(path: PathLike, classes: Sequence[str] = NUSCENES_CLASSES
     lookup = {c: i for i, c in enumerate(classes)}
     out = {}
     for img, entries in doc['images'].items():
+        if not isinstance(entries, list):
+            raise ValueError(f'{path}: images[{img!r}] must be a list of '
+                             f'instances, got {type(entries).__name__}')
         rows = []
         for i, e in enumerate(entries):
             _check_entry(e, classes, f'{path}: images[{img!r}][{i}]')
@@ -132,7 +143,9 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
                          classes: Sequence[str] = NUSCENES_CLASSES,
                          category_map: Optional[Mapping[str, str]] = None,
                          skip_unknown: bool = False, score_thr: float = 0.0,
-                         source: str = 'COCO results') -> Dict[str, List[dict]]:
+                         source: str = 'COCO results',
+                         images_source: str = 'COCO images file'
+                         ) -> Dict[str, List[dict]]:
     """COCO-style results -> our per-image entries.
 
     Args:
@@ -147,16 +160,38 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
         skip_unknown: drop results whose category is not in ``classes``
             instead of raising.
         score_thr: drop results below this score.
-        source: name of the input for error messages.
+        source: name of the results input for error messages.
+        images_source: name of the ``coco`` input for error messages.
+
+    Raises:
+        KeyError / ValueError: naming the input, the result and the image: a
+            missing key, an unknown image / category, a score that is not a
+            finite number in [0, 1], a mask of another size, an RLE string
+            whose runs do not cover the image.
     """
+    if not isinstance(coco, Mapping):
+        raise ValueError(f'{images_source}: expected a COCO dict with '
+                         f"'images' and 'categories', got {type(coco).__name__}")
     for key in ('images', 'categories'):
         if key not in coco:
-            raise KeyError(f"{source}: COCO images file lacks '{key}'")
+            raise KeyError(f"{images_source}: COCO images file lacks '{key}'")
     category_map = dict(category_map or {})
+    for i, im in enumerate(coco['images']):
+        missing = [k for k in ('id', 'file_name', 'height', 'width')
+                   if not isinstance(im, Mapping) or k not in im]
+        if missing:
+            raise KeyError(f'{images_source}: images[{i}] lacks {missing}')
+    for i, c in enumerate(coco['categories']):
+        if not isinstance(c, Mapping) or 'id' not in c or 'name' not in c:
+            raise KeyError(f"{images_source}: categories[{i}] lacks 'id' / "
+                           "'name'")
     images = {im['id']: im for im in coco['images']}
     names = {c['id']: category_map.get(c['name'], c['name']) for c in coco['categories']}
     out: Dict[str, List[dict]] = {im['file_name']: [] for im in coco['images']}
     for i, r in enumerate(results):
+        if not isinstance(r, Mapping):
+            raise ValueError(f'{source}: result [{i}] must be a dict, got '
+                             f'{type(r).__name__}')
         for key in ('image_id', 'category_id', 'score', 'segmentation'):
             if key not in r:
                 raise KeyError(f'{source}: result [{i}] lacks {key!r}')
@@ -173,24 +208,35 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
             raise ValueError(f'{source}: result [{i}] has category {name!r} that is not '
                              f'one of {list(classes)} (map it with --category-map '
                              'or pass --skip-unknown)')
-        if float(r['score']) < score_thr:
-            continue
         im = images[r['image_id']]
+        where = f'{source}: result [{i}] (image {im["file_name"]})'
+        score = check_number(r['score'], f'{where}: score', 0.0, 1.0)
+        if score < score_thr:
+            continue
         h, w = int(im['height']), int(im['width'])
         seg = r['segmentation']
         if isinstance(seg, list):                 # polygons
             rle = mask_utils.merge(mask_utils.frPyObjects(seg, h, w))
+        elif not isinstance(seg, Mapping):
+            raise ValueError(f'{where}: segmentation must be polygons or a '
+                             f'COCO RLE dict, got {type(seg).__name__}')
         elif isinstance(seg.get('counts'), list):  # uncompressed RLE
             rle = mask_utils.frPyObjects(seg, h, w)
         else:
+            check_rle(seg, where, image_hw=(h, w))
             counts = seg['counts']
             rle = {'size': list(seg['size']),
                    'counts': counts.encode('ascii') if isinstance(counts, str) else counts}
         if list(rle['size']) != [h, w]:
-            raise ValueError(f'{source}: result [{i}] mask size {list(rle["size"])} differs '
+            raise ValueError(f'{where}: mask size {list(rle["size"])} differs '
                              f'from image {im["file_name"]} size {[h, w]}')
         if 'bbox' in r:
-            x, y, bw, bh = (float(v) for v in r['bbox'])
+            bbox = r['bbox']
+            if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
+                raise ValueError(f'{where}: bbox must be COCO [x, y, w, h], '
+                                 f'got {bbox!r}')
+            x, y, bw, bh = (check_number(v, f'{where}: bbox {list(bbox)}')
+                            for v in bbox)
         else:
             x, y, bw, bh = (float(v) for v in mask_utils.toBbox(rle))
         counts = rle['counts']
@@ -206,17 +252,14 @@ def convert_coco_files(results_path: PathLike, images_path: PathLike, out_path: 
                        category_map: Optional[Mapping[str, str]] = None,
                        skip_unknown: bool = False, score_thr: float = 0.0) -> int:
     """File version of :func:`convert_coco_results`; returns the entry count."""
-    for p in (results_path, images_path):
-        if not os.path.isfile(p):
-            raise FileNotFoundError(f'convert-instances: file not found: {p}')
-    with open(results_path) as f:
-        results = json.load(f)
+    check_output_file(out_path, '--out')
+    results = read_json(results_path, 'COCO results file')
     if not isinstance(results, list):
         raise ValueError(f'{results_path}: expected a JSON list of COCO results, '
                          f'got {type(results).__name__}')
-    with open(images_path) as f:
-        coco = json.load(f)
+    coco = read_json(images_path, 'COCO images file')
     images = convert_coco_results(results, coco, classes, category_map, skip_unknown,
-                                  score_thr, source=os.fspath(results_path))
+                                  score_thr, source=os.fspath(results_path),
+                                  images_source=os.fspath(images_path))
     dump_instances2d(images, out_path, classes)
     return sum(len(v) for v in images.values())

@@ -97,6 +97,9 @@ class NuScenesTemporalDataset(BaseDataset):
     def load_data_list(self) -> List[dict]:
         infos = read_info_file(self.ann_file)
         file_meta = infos['metainfo']
+        # infos of a re-rendered world (same tokens, other calibration) refused
+        from .converters.infos import check_database_source
+        check_database_source(file_meta, self.data_root, name=self.ann_file)
         for key in ('dataset', 'version', 'info_version'):
             self._metainfo.setdefault(key, file_meta[key])
         self._metainfo['cameras'] = list(self.cameras)

@@ -52,10 +52,8 @@ def safe_torch_load(file: Any, map_location: Optional[Any] = None) -> Any:
 
 def load_from_local_safe(filename: str, map_location: Optional[Any] = None):
     """mmengine local-file checkpoint loader, weights-only."""
-    filename = osp.expanduser(filename)
-    if not osp.isfile(filename):
-        raise FileNotFoundError(f'checkpoint file {filename!r} does not exist')
-    return safe_torch_load(filename, map_location=map_location)
+    from iabev_plugin.utils.validation import read_checkpoint
+    return read_checkpoint(osp.expanduser(filename), map_location=map_location)
 
 
 def register_safe_checkpoint_loader() -> None:

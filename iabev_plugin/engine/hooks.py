@@ -1,7 +1,7 @@
 """Hooks of the training engine."""
 from __future__ import annotations
 
-from typing import Optional
+from typing import Dict, List, Optional
 
 import numpy as np
 import torch
@@ -47,3 +47,205 @@ class IterationSeedHook(Hook):
         if seed is None:  # mmengine always sets one; be safe for bare runners
             return
         torch.manual_seed(iteration_seed(seed, runner.iter))
+
+
+# Non-finite loss terms named in a message before "(and N more)".
+SHOWN_TERMS = 4
+
+
+class NonFiniteLossError(FloatingPointError):
+    """Training produced a non-finite loss / gradient / weight (the
+    ``iabev`` CLI prints it in one line)."""
+
+
+def _is_finite(value) -> bool:
+    if torch.is_tensor(value):
+        return bool(torch.isfinite(value.detach()).all())
+    try:
+        return bool(np.isfinite(np.asarray(value, dtype=np.float64)).all())
+    except (TypeError, ValueError):
+        return True          # not a number: nothing to check
+
+
+def _fmt(value) -> str:
+    if torch.is_tensor(value):
+        value = value.detach().float().mean().item() if value.numel() else 0.
+    try:
+        return f'{float(value):.4g}'
+    except (TypeError, ValueError):
+        return repr(value)
+
+
+class _StepGuard:
+    """Wraps one optim wrapper's ``backward`` / ``step`` (instance
+    attributes): a non-finite loss or gradient skips ``optimizer.step``
+    (``update_params`` then zeroes the gradients as usual).
+
+    The gradients are checked before ``step`` clips them, on every rank;
+    under DDP the decision is all-reduced so that all replicas skip
+    together.  ``AmpOptimWrapper``'s loss scaler skips inf/NaN float16
+    gradients itself (and lowers the scale), so only the loss is checked
+    there.
+    """
+
+    def __init__(self, wrapper, param_names: Dict[int, str]) -> None:
+        from mmengine.optim import AmpOptimWrapper
+        self.wrapper = wrapper
+        self.param_names = param_names
+        self.check_grads = not isinstance(wrapper, AmpOptimWrapper)
+        self.loss_finite = True       # of every backward since the last step
+        self.skipped: Optional[str] = None   # why the last step was skipped
+        self._backward, self._step = wrapper.backward, wrapper.step
+        wrapper.backward, wrapper.step = self.backward, self.step
+
+    def remove(self) -> None:
+        # drop the instance attributes: the class methods show through again
+        for name in ('backward', 'step'):
+            self.wrapper.__dict__.pop(name, None)
+
+    def backward(self, loss: torch.Tensor, **kwargs) -> None:
+        self.loss_finite &= _is_finite(loss)
+        self._backward(loss, **kwargs)
+
+    def _bad_grads(self) -> List[str]:
+        params = [p for group in self.wrapper.optimizer.param_groups
+                  for p in group['params'] if p.grad is not None]
+        if not params:
+            return []
+        finite = torch.stack([torch.isfinite(p.grad).all() for p in params])
+        return [self.param_names.get(id(p), '<unnamed>')
+                for p, ok in zip(params, finite.tolist()) if not ok]
+
+    def step(self, **kwargs) -> None:
+        reasons = []
+        if not self.loss_finite:
+            reasons.append('the loss is not finite')
+        bad = self._bad_grads() if self.check_grads else []
+        if bad:
+            reasons.append(f'{len(bad)} parameter gradient(s) are not finite, '
+                           f'e.g. {bad[:3]}')
+        skip = bool(reasons)
+        from mmengine.dist import all_reduce, get_world_size
+        if get_world_size() > 1:   # every replica skips, or none
+            flag = torch.tensor(float(skip),
+                                device=next(iter(self._devices()), 'cpu'))
+            all_reduce(flag, op='max')
+            if flag.item() > 0 and not skip:
+                reasons.append('another rank had a non-finite loss / gradient')
+            skip = flag.item() > 0
+        self.loss_finite = True
+        if skip:
+            self.skipped = '; '.join(reasons)
+            return
+        self._step(**kwargs)
+
+    def _devices(self):
+        for group in self.wrapper.optimizer.param_groups:
+            for p in group['params']:
+                yield p.device
+
+
+@HOOKS.register_module()
+class NonFiniteGuardHook(Hook):
+    """Stop training on a non-finite loss or gradient; never save NaN weights.
+
+    mmengine trains on after the loss turned NaN: every later step writes
+    NaN into the weights, the run saves a checkpoint of them and exits 0.
+    With this hook (in ``default_runtime.py``'s ``custom_hooks``; the
+    ``iabev`` commands add it to a config that lacks it):
+
+    * an iteration whose loss or gradients are not finite does not update
+      the weights (the optimizer step is skipped, with a warning naming the
+      iteration and the loss terms);
+    * after more than ``max_skipped_steps`` such iterations in a run,
+      training stops with :class:`NonFiniteLossError` naming the iteration
+      and the non-finite loss terms, before any checkpoint of that
+      iteration is written;
+    * a checkpoint whose weights hold NaN / inf is never written (e.g. batch
+      norm statistics poisoned by a NaN forward pass).
+
+    Args:
+        max_skipped_steps: how many non-finite iterations a run may skip
+            before it stops (0: stop at the first).
+    """
+
+    priority = 'ABOVE_NORMAL'   # after_train_iter before logger / checkpoint
+
+    def __init__(self, max_skipped_steps: int = 3) -> None:
+        if int(max_skipped_steps) != max_skipped_steps or max_skipped_steps < 0:
+            raise ValueError(f'NonFiniteGuardHook.max_skipped_steps: expected '
+                             f'an integer >= 0, got {max_skipped_steps!r}')
+        self.max_skipped_steps = int(max_skipped_steps)
+        self.num_skipped = 0
+        self._first_skip: Optional[str] = None
+        self._guards: List[_StepGuard] = []
+        self._bad_terms: List[str] = []
+
+    def before_train(self, runner) -> None:
+        from mmengine.model import is_model_wrapper
+        from mmengine.optim import OptimWrapperDict
+        self.num_skipped, self._first_skip = 0, None
+        model = runner.model.module if is_model_wrapper(runner.model) \
+            else runner.model
+        names = {id(p): n for n, p in model.named_parameters()}
+        wrapper = runner.optim_wrapper
+        wrappers = list(wrapper.optim_wrappers.values()) \
+            if isinstance(wrapper, OptimWrapperDict) else [wrapper]
+        self._guards = [_StepGuard(w, names) for w in wrappers]
+
+    def after_train(self, runner) -> None:
+        for guard in self._guards:
+            guard.remove()
+        self._guards = []
+
+    def after_train_iter(self, runner, batch_idx: int,
+                         data_batch: Optional[dict] = None,
+                         outputs: Optional[dict] = None) -> None:
+        iteration = runner.iter + 1          # as the log's Iter(train) [i/N]
+        terms = [f'{k}={_fmt(v)}' for k, v in (outputs or {}).items()
+                 if 'loss' in k and not _is_finite(v)]
+        if terms:
+            shown = ', '.join(terms[:SHOWN_TERMS]) + (
+                f' (and {len(terms) - SHOWN_TERMS} more)'
+                if len(terms) > SHOWN_TERMS else '')
+            self._bad_terms.append(f'{shown} at iteration {iteration}')
+        reasons = [g.skipped for g in self._guards if g.skipped]
+        if not reasons:
+            return
+        for guard in self._guards:
+            guard.skipped = None
+        self.num_skipped += 1
+        what = (f'non-finite loss term(s) {"; ".join(self._bad_terms)}'
+                if self._bad_terms else
+                f'iteration {iteration}: the loss terms are finite')
+        self._bad_terms = []
+        detail = f'{what}; {"; ".join(reasons)}'
+        if self._first_skip is None:
+            self._first_skip = detail
+        if self.num_skipped > self.max_skipped_steps:
+            raise NonFiniteLossError(
+                f'training stopped: {detail}; this is non-finite iteration '
+                f'{self.num_skipped} of at most max_skipped_steps='
+                f'{self.max_skipped_steps} (NonFiniteGuardHook). No '
+                'checkpoint of this state was written. Lower the learning '
+                'rate (optim_wrapper.optimizer.lr) or clip gradients '
+                '(optim_wrapper.clip_grad)')
+        runner.logger.warning(
+            f'{detail}: the weights were not updated (skipped step '
+            f'{self.num_skipped} of at most {self.max_skipped_steps})')
+
+    def before_save_checkpoint(self, runner, checkpoint: dict) -> None:
+        state = checkpoint.get('state_dict', {})
+        bad = [k for k, v in state.items()
+               if torch.is_tensor(v) and v.is_floating_point()
+               and not bool(torch.isfinite(v).all())]
+        if bad:
+            history = (f'; {self.num_skipped} non-finite iteration(s) were '
+                       f'skipped before, the first: {self._first_skip}'
+                       if self._first_skip else '')
+            raise NonFiniteLossError(
+                f'training stopped at iteration {runner.iter + 1}: refusing to '
+                f'save a checkpoint, {len(bad)} weight tensor(s) hold NaN or '
+                f'infinite values, e.g. {bad[:3]}{history}. Lower the '
+                'learning rate (optim_wrapper.optimizer.lr) or clip gradients '
+                '(optim_wrapper.clip_grad)')

@@ -266,13 +266,8 @@ def load_results_json(path: PathLike) -> Tuple[Dict[str, List[dict]], dict]:
     Returns:
         ``results`` (sample token -> records) and ``meta``.
     """
-    if not os.path.isfile(path):
-        raise FileNotFoundError(f'results file {path} does not exist')
-    with open(path) as f:
-        try:
-            data = json.load(f)
-        except json.JSONDecodeError as err:
-            raise ValueError(f'{path}: not valid JSON ({err})') from err
+    from iabev_plugin.utils.validation import read_json
+    data = read_json(path, 'results file')
     if not isinstance(data, dict) or 'results' not in data:
         raise KeyError(f"{path}: expected a dict with 'meta' and 'results' "
                        '(the nuScenes detection results format)')

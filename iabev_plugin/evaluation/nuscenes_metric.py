@@ -59,18 +59,19 @@ def run_devkit_eval(result_path: str, data_root: str, version: str,
     """The devkit's ``DetectionEval`` (``detection_cvpr_2019``) on a results
     file; writes its own files into ``output_dir`` and returns its summary."""
     try:
-        from nuscenes import NuScenes
         from nuscenes.eval.common.config import config_factory
         from nuscenes.eval.detection.evaluate import DetectionEval
     except ImportError as err:
         raise ImportError(
             "backend='devkit' needs nuscenes-devkit "
             '(pip install nuscenes-devkit)') from err
+    from iabev_plugin.datasets.converters.nuscenes_converter import (
+        load_nuscenes)
     if not os.path.isdir(os.path.join(data_root, version)):
         raise FileNotFoundError(
             f'{data_root}/{version}: no nuScenes database tables there '
             "(backend='devkit' reads the GT from the database)")
-    nusc = NuScenes(version=version, dataroot=data_root, verbose=False)
+    nusc = load_nuscenes(data_root, version, verbose=False)
     try:
         evaluator = DetectionEval(
             nusc, config=config_factory('detection_cvpr_2019'),

@@ -1,3 +1,4 @@
-from .io import atomic_write, atomic_path
+from .io import atomic_path, atomic_paths, atomic_write, remove_stale_temporaries
 
-__all__ = ['atomic_write', 'atomic_path']
+__all__ = ['atomic_write', 'atomic_path', 'atomic_paths',
+           'remove_stale_temporaries']

@@ -7,14 +7,20 @@ converter (which writes it) and the dataset (which reads it through
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import os
-import pickle
+import warnings
 from pathlib import Path
-from typing import Any, Dict, Union
+from typing import Any, Dict, Mapping, Union
 
 # Bumped when the content of an info changes in a way readers must know.
-INFO_VERSION = '1.1'
+# 1.2: metainfo 'source' (database version + calibration fingerprint).
+INFO_VERSION = '1.2'
 BOX_CONVENTION = 'gravity_center'
+# The tables whose content decides every matrix of an info (intrinsics and
+# sensor mounting): their fingerprint is recorded in metainfo['source'].
+CALIBRATION_TABLES = ('calibrated_sensor', 'sensor')
 
 METAINFO_KEYS = ('dataset', 'version', 'info_version', 'categories',
                  'box_convention')
@@ -32,6 +38,69 @@ OPTIONAL_INSTANCE_KEYS = ('category_name',)
 CAM_INSTANCE_KEYS = ('bbox', 'bbox_label', 'bbox_3d_index')
 
 _RERUN = 're-run `iabev create-data nuscenes` to write the v2 layout'
+
+
+def calibration_fingerprint(tables: Union[str, os.PathLike]) -> str:
+    """SHA-256 of the calibration tables of a nuScenes table folder (their
+    records sorted by token, keys sorted: formatting does not count).
+
+    Raises:
+        FileNotFoundError / ValueError: a table is missing or not JSON.
+    """
+    from iabev_plugin.utils.validation import read_json
+    digest = hashlib.sha256()
+    for name in CALIBRATION_TABLES:
+        path = Path(tables) / f'{name}.json'
+        records = read_json(path, 'nuScenes table')
+        if not isinstance(records, list) or not all(
+                isinstance(r, dict) for r in records):
+            raise ValueError(f'nuScenes table {path}: expected a list of '
+                             'records')
+        records = sorted(records, key=lambda r: str(r.get('token', '')))
+        digest.update(name.encode())
+        digest.update(json.dumps(records, sort_keys=True,
+                                 separators=(',', ':')).encode())
+    return digest.hexdigest()
+
+
+def database_source(root: Union[str, os.PathLike], version: str) -> Dict[str, str]:
+    """``metainfo['source']`` of infos made from the database at ``root``."""
+    return {'database_version': version,
+            'calibration_fingerprint': calibration_fingerprint(
+                Path(root) / version)}
+
+
+def check_database_source(metainfo: Mapping[str, Any],
+                          data_root: Union[str, os.PathLike],
+                          name: str = 'infos') -> None:
+    """Refuse infos made from another database than the one at ``data_root``.
+
+    A world re-rendered with the same seed has the same tokens, so stale
+    infos would load and give wrong matrices (``cam2img``) without a word.
+    Infos without ``source`` (info_version < 1.2) and a ``data_root``
+    without the tables cannot be checked: a warning / nothing.
+
+    Raises:
+        ValueError: the calibration tables at ``data_root`` differ from the
+            ones the infos were made from (the message names both).
+    """
+    source = metainfo.get('source')
+    if not isinstance(source, Mapping):
+        warnings.warn(f'{name} does not record the database it was made from '
+                      f'(info_version {metainfo.get("info_version")!r} < '
+                      f'{INFO_VERSION}), so it cannot be checked against '
+                      f'{data_root}; re-run `iabev create-data nuscenes`')
+        return
+    tables = Path(data_root) / str(source.get('database_version'))
+    if not all((tables / f'{t}.json').is_file() for t in CALIBRATION_TABLES):
+        return          # only the samples are there: nothing to compare
+    if calibration_fingerprint(tables) != source.get('calibration_fingerprint'):
+        raise ValueError(
+            f'{name} was made from another database than {tables}: the '
+            f'calibration tables ({", ".join(CALIBRATION_TABLES)}) differ, so '
+            'its camera matrices (cam2img, lidar2cam) would be wrong '
+            '(re-rendered world, other image size?); re-run `iabev '
+            f'create-data nuscenes --root {data_root}` for this database')
 
 
 def validate_infos(infos: Any, name: str = 'infos') -> Dict[str, Any]:
@@ -79,6 +148,9 @@ def validate_infos(infos: Any, name: str = 'infos') -> Dict[str, Any]:
                          f'got {type(data_list).__name__}')
     for i, info in enumerate(data_list):
         where = f'{name}: data_list[{i}]'
+        if not isinstance(info, dict):
+            raise ValueError(f'{where} must be a dict, got '
+                             f'{type(info).__name__}')
         missing = [k for k in INFO_KEYS if k not in info]
         if missing:
             raise KeyError(f'{where} lacks {missing}; {_RERUN}')
@@ -86,6 +158,9 @@ def validate_infos(infos: Any, name: str = 'infos') -> Dict[str, Any]:
         if prev != -1 and not 0 <= prev < len(data_list):
             raise ValueError(f'{where}: prev_idx {prev} is outside the '
                              f'data_list (length {len(data_list)})')
+        if not isinstance(info['images'], dict):
+            raise ValueError(f"{where}['images'] must map camera names to "
+                             f"dicts, got {type(info['images']).__name__}")
         for cam, img in info['images'].items():
             missing = [k for k in IMAGE_KEYS if k not in img]
             if missing:
@@ -110,14 +185,11 @@ def load_infos(path: Union[str, os.PathLike]) -> Dict[str, Any]:
         FileNotFoundError: ``path`` does not exist.
         ValueError / KeyError: see :func:`validate_infos`.
     """
+    from iabev_plugin.utils.validation import read_pickle
     path = Path(path)
-    if not path.is_file():
+    if not path.exists():
         raise FileNotFoundError(
             f'info file {path} does not exist; create it with '
             f'`iabev create-data nuscenes --root DATA --out DIR`')
-    with open(path, 'rb') as f:
-        try:
-            infos = pickle.load(f)
-        except (pickle.UnpicklingError, EOFError) as err:
-            raise ValueError(f'{path}: not a readable pickle ({err})') from err
+    infos = read_pickle(path, 'info file')
     return validate_infos(infos, name=str(path))

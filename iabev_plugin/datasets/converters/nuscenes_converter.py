@@ -32,8 +32,9 @@ from tqdm import tqdm
 
 from iabev_plugin.structures.classes import (CAMERA_NAMES, CATEGORY_TO_CLASS,
                                              NUSCENES_CLASSES)
-from iabev_plugin.utils.io import atomic_write
-from .infos import BOX_CONVENTION, INFO_VERSION
+from iabev_plugin.utils.io import atomic_paths
+from iabev_plugin.utils.validation import check_output_dir, read_json
+from .infos import BOX_CONVENTION, INFO_VERSION, database_source
 
 PathLike = Union[str, os.PathLike]
 
@@ -201,13 +202,41 @@ def _check_file(root: Path, sd: dict, what: str) -> str:
     return rel
 
 
-def _load_nuscenes(root: Path, version: str, verbose: bool):
+def _find_bad_table(tables: Path) -> None:
+    """Raise the named error of the first table that is not valid JSON or
+    not a list of records."""
+    for name in NUSCENES_TABLES:
+        path = tables / f'{name}.json'
+        records = read_json(path, 'nuScenes table')
+        if not isinstance(records, list) or not all(
+                isinstance(r, dict) and 'token' in r for r in records):
+            raise ValueError(f'nuScenes table {path}: expected a list of '
+                             "records with a 'token'")
+
+
+def load_nuscenes(root: PathLike, version: str, verbose: bool = False):
+    """The devkit's ``NuScenes(version, root)`` whose failures name the
+    database and the table (the devkit's own ``json.load`` error does not).
+
+    Raises:
+        FileNotFoundError / ValueError: see :func:`check_nuscenes_root`, a
+            table that is not valid JSON (named), inconsistent tables.
+    """
+    root = Path(root)
+    tables = check_nuscenes_root(root, version)
     # Imported here: loading the devkit pulls matplotlib, sklearn, cv2.
     from nuscenes.nuscenes import NuScenes
     try:
         return NuScenes(version=version, dataroot=str(root), verbose=verbose)
+    except (ValueError, TypeError, AttributeError, IndexError) as err:
+        # json.JSONDecodeError, or a table of another shape
+        _find_bad_table(tables)
+        raise ValueError(f'nuScenes {version} at {root}: the devkit cannot '
+                         f'read the tables ({type(err).__name__}: {err})'
+                         ) from err
     except AssertionError as err:
         # The devkit asserts on missing map masks / inconsistent tables.
+        _find_bad_table(tables)
         msg = str(err)
         if 'does not exist' in msg:
             raise FileNotFoundError(f'nuScenes {version} at {root}: {msg}') \
@@ -215,6 +244,7 @@ def _load_nuscenes(root: Path, version: str, verbose: bool):
         raise ValueError(f'nuScenes {version} at {root}: devkit refused the '
                          f'database: {msg}') from err
     except KeyError as err:
+        _find_bad_table(tables)
         raise ValueError(f'nuScenes {version} at {root}: inconsistent tables, '
                          f'a record refers to token {err} that is not in its '
                          f'table') from err
@@ -410,8 +440,8 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
     from nuscenes.utils.splits import create_splits_scenes
 
     root = Path(root)
-    check_nuscenes_root(root, version)
-    nusc = _load_nuscenes(root, version, verbose=False)
+    check_output_dir(out_dir, '--out')
+    nusc = load_nuscenes(root, version, verbose=False)
     splits = create_splits_scenes()
     by_name = {scene['name']: scene for scene in nusc.scene}
 
@@ -440,6 +470,8 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
         'info_version': INFO_VERSION,
         'categories': {name: i for i, name in enumerate(NUSCENES_CLASSES)},
         'box_convention': BOX_CONVENTION,
+        # what the infos were made from: the dataset refuses another database
+        'source': database_source(root, version),
     }
     results = {}
     with tqdm(total=total, desc=f'nuScenes {version} infos',
@@ -454,12 +486,12 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
             results[file_split] = {'metainfo': dict(metainfo),
                                    'data_list': data_list}
 
-    # Written only once every split converted: bad input leaves no file.
+    # Written only once every split converted (bad input leaves no file),
+    # and renamed together (an interruption leaves the old set or the new).
     out_dir = Path(out_dir)
-    paths = {}
-    for file_split, infos in results.items():
-        path = out_dir / f'{prefix}_infos_{file_split}.pkl'
-        with atomic_write(path, 'wb') as f:
-            pickle.dump(infos, f, protocol=pickle.HIGHEST_PROTOCOL)
-        paths[file_split] = path
+    paths = {split: out_dir / f'{prefix}_infos_{split}.pkl' for split in results}
+    with atomic_paths(list(paths.values())) as tmps:
+        for tmp, (split, infos) in zip(tmps, results.items()):
+            with open(tmp, 'wb') as f:
+                pickle.dump(infos, f, protocol=pickle.HIGHEST_PROTOCOL)
     return paths

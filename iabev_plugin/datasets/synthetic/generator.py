@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import uuid
 from dataclasses import dataclass
@@ -18,7 +19,8 @@ import cv2
 import numpy as np
 
 from ...structures.classes import NUSCENES_CLASSES
-from ...utils.io import atomic_write
+from ...utils.io import atomic_write, remove_stale_temporaries
+from ...utils.validation import check_output_dir
 from ..instances2d import dump_instances2d
 from . import rig as rig_mod
 from .camera import JPEG_QUALITY, part_corners, render_camera, shadow_raster
@@ -29,6 +31,9 @@ from .scene import SceneLayout, build_scene
 from .segmentor import simulate_detections
 
 RENDERER_VERSION = '1.0'
+# The marker file synthetic_world.json names this generator: --overwrite
+# replaces only folders that carry it (is_synthetic_world).
+GENERATOR_NAME = 'iabev_plugin.datasets.synthetic'
 KEYFRAME_INTERVAL_US = 500_000        # 2 Hz key frames
 KEYFRAME_JITTER_US = 4_000            # real key frames are not exactly 0.5 s apart
 BASE_TIMESTAMP_US = 1_533_000_000_000_000
@@ -355,7 +360,8 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
 
     Args:
         out_dir: dataroot to create (must not exist or be empty, unless
-            ``overwrite``).
+            ``overwrite``).  Hidden leftovers of killed runs next to it
+            (``.NAME.tmp-PID-*``) are removed first.
         num_scenes: number of scenes (logs); train scenes come first.
         samples_per_scene: key frames per scene (2 Hz).
         num_cams: cameras (the first ``num_cams`` of ``CAMERA_NAMES``).
@@ -367,7 +373,9 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         version: 'v1.0-trainval' or 'v1.0-mini' (table folder and split names).
         progress: show a tqdm bar over key frames.
         num_val_scenes: scenes given devkit val-split names (default one in five).
-        overwrite: replace an existing non-empty ``out_dir``.
+        overwrite: replace an existing non-empty ``out_dir`` that holds a
+            world written by this function (and at most info files written
+            into it); any other folder is refused and left untouched.
         lidar_beams: LiDAR beams over the +10..-30 degree field (32 as nuScenes).
         lidar_azimuth_bins: LiDAR azimuth steps per revolution (1080 ~ 0.33 deg;
             fewer makes tiny test worlds cheaper).
@@ -383,6 +391,10 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
     if num_scenes < 1 or samples_per_scene < 1:
         raise ValueError(f'num_scenes and samples_per_scene must be >= 1, got '
                          f'{num_scenes}, {samples_per_scene}')
+    from ...structures.classes import CAMERA_NAMES
+    if not 1 <= num_cams <= len(CAMERA_NAMES):
+        raise ValueError(f'num_cams: expected 1..{len(CAMERA_NAMES)}, got '
+                         f'{num_cams}')
     if len(image_size) != 2 or min(image_size) < 16:
         raise ValueError(f'image_size: expected (H, W) >= 16, got {image_size}')
     if num_val_scenes is None:
@@ -396,12 +408,17 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         raise ValueError(f'lidar_beams >= 2 and lidar_azimuth_bins >= 8 expected, got '
                          f'{lidar_beams}, {lidar_azimuth_bins}')
     names = scene_names(num_scenes, num_val_scenes, version)
-    out = Path(out_dir)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise ValueError(f'output {out} exists and is not empty; pass --overwrite '
-                         '(overwrite=True) to replace it')
+    out = check_output_dir(Path(out_dir), 'output')
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ValueError(f'output {out} exists and is not empty; pass '
+                             '--overwrite (overwrite=True) to replace the '
+                             'synthetic world in it')
+        check_replaceable_world(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f'.{out.name}.tmp-{uuid.uuid4().hex[:8]}'
+    # Leftovers of runs that were killed outright (SIGKILL: no cleanup ran).
+    remove_stale_temporaries(out.parent, _partial_pattern(out.name))
+    tmp = out.parent / f'.{out.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}'
     tmp.mkdir()
     try:
         db = Database(cfg.seed)
@@ -411,7 +428,7 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         _write_map(db, tmp)
         db.write(tmp / version)
         dump_instances2d(segmentor, tmp / SEGMENTOR_FILE, NUSCENES_CLASSES)
-        meta = {'generator': 'iabev_plugin.datasets.synthetic', 'renderer_version':
+        meta = {'generator': GENERATOR_NAME, 'renderer_version':
                 RENDERER_VERSION, 'seed': cfg.seed, 'version': version,
                 'num_scenes': num_scenes, 'num_val_scenes': num_val_scenes,
                 'samples_per_scene': samples_per_scene, 'num_cams': num_cams,
@@ -468,18 +485,21 @@ def _render_scenes(db: Database, cfg: WorldConfig, root: Path, names: Sequence[s
         jobs = [(cfg, root, i, name) for i, name in enumerate(names)]
         # spawn: the parent may hold threads (torch, BLAS, OpenCV) that fork
         # would copy in a locked state.
+        ex = ProcessPoolExecutor(num_workers, mp_context=mp.get_context('spawn'),
+                                 initializer=_worker_ignores_sigint)
         try:
-            with ProcessPoolExecutor(num_workers, mp_context=mp.get_context('spawn')) as ex:
-                for res in ex.map(_scene_job, jobs):
-                    results[res[0]] = res
-                    if pbar is not None:
-                        pbar.update(cfg.samples_per_scene)
-        except BrokenProcessPool as err:
-            raise RuntimeError(
-                'make_synthetic_world: a worker process died. When calling it from a '
-                "script with num_workers > 1, guard the call with `if __name__ == "
-                "'__main__':` (multiprocessing spawn re-imports the script), or pass "
-                'num_workers=1.') from err
+            for res in ex.map(_scene_job, jobs):
+                results[res[0]] = res
+                if pbar is not None:
+                    pbar.update(cfg.samples_per_scene)
+            ex.shutdown()
+        except BaseException as err:
+            # Interrupted (SIGINT / SIGTERM) or failed: stop the workers
+            # before the caller deletes the folder they write into.
+            _stop_workers(ex)
+            if isinstance(err, BrokenProcessPool):
+                raise _worker_died() from err
+            raise
         summaries = []
         for i in range(len(names)):     # merge in scene order: deterministic tables
             _, tables, seg, summary = results[i]
@@ -495,6 +515,33 @@ def _render_scenes(db: Database, cfg: WorldConfig, root: Path, names: Sequence[s
             pbar.close()
 
 
+def _worker_died() -> RuntimeError:
+    return RuntimeError(
+        'make_synthetic_world: a worker process died. When calling it from a '
+        "script with num_workers > 1, guard the call with `if __name__ == "
+        "'__main__':` (multiprocessing spawn re-imports the script), or pass "
+        'num_workers=1.')
+
+
+def _worker_ignores_sigint() -> None:
+    """Workers leave SIGINT to the parent, which stops them (a terminal's
+    Ctrl-C reaches the whole process group: no traceback per worker)."""
+    import signal
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def _stop_workers(ex) -> None:
+    """Cancel the pending scenes and kill the running ones (the executor
+    has no public way to stop a running job before Python 3.14)."""
+    processes = list(getattr(ex, '_processes', {}).values())
+    ex.shutdown(wait=False, cancel_futures=True)
+    for proc in processes:
+        if proc.is_alive():
+            proc.kill()
+    for proc in processes:
+        proc.join(timeout=10)
+
+
 def _write_map(db: Database, root: Path) -> None:
     """One map record for all logs.  The semantic map is not modelled: the
     mask is a small blank placeholder so that the devkit loads."""
@@ -506,12 +553,83 @@ def _write_map(db: Database, root: Path) -> None:
                    'category': 'semantic_prior', 'filename': fname})
 
 
+def _partial_pattern(name: str) -> str:
+    """Regex of the hidden folders a run makes next to ``name``: the world
+    being written (``.NAME.tmp-PID-XXXXXXXX``) and the replaced world being
+    deleted (``.NAME.old-PID-XXXXXXXX``); older versions wrote no PID."""
+    return rf'\.{re.escape(name)}\.(?:tmp|old)-(?:(?P<pid>\d+)-)?[0-9a-f]{{8}}'
+
+
+# What a world folder may hold besides the world: the info files
+# `iabev create-data nuscenes --out <world>` (and the demo) write into it,
+# and the temporaries of an interrupted atomic write.
+_WORLD_EXTRA = re.compile(r'[^/]+_infos_[^/]+\.pkl|(?:.*/)?\.[^/]+\.tmp')
+
+
+def _world_file_pattern(version: str) -> 're.Pattern':
+    from ...structures.classes import CAMERA_NAMES
+    from ..converters.nuscenes_converter import NUSCENES_TABLES
+    channels = '|'.join(map(re.escape, (*CAMERA_NAMES, 'LIDAR_TOP')))
+    tables = '|'.join(NUSCENES_TABLES)
+    return re.compile(
+        rf'synthetic_world\.json|{re.escape(version)}/(?:{tables})\.json|'
+        rf'samples/(?:{channels})/[^/]+\.(?:jpg|pcd\.bin)|maps/[^/]+\.png|'
+        rf'{re.escape(SEGMENTOR_FILE)}')
+
+
+def is_synthetic_world(path: PathLike) -> bool:
+    """Whether ``path`` holds a world this generator wrote (its marker file
+    ``synthetic_world.json`` names the generator)."""
+    marker = Path(path) / 'synthetic_world.json'
+    try:
+        meta = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and meta.get('generator') == GENERATOR_NAME
+
+
+def check_replaceable_world(out: Path) -> None:
+    """``overwrite`` replaces only what this generator wrote.
+
+    ``out`` must hold a synthetic world (marker file) and nothing else but
+    the files of a world (tables, samples, maps, segmentor file) and info
+    files written into it; otherwise nothing is deleted.
+
+    Raises:
+        ValueError: naming the folder and (some of) the foreign files.
+    """
+    if not is_synthetic_world(out):
+        raise ValueError(
+            f'--overwrite: {out} is not a synthetic world (no '
+            'synthetic_world.json written by `iabev make-synthetic`), so it is '
+            'not replaced and nothing in it was deleted; pick an empty or new '
+            '--out')
+    meta = json.loads((out / 'synthetic_world.json').read_text())
+    known = _world_file_pattern(str(meta.get('version', '')))
+    foreign = []
+    for dirpath, dirnames, filenames in os.walk(out):
+        rel_dir = Path(dirpath).relative_to(out)
+        for name in filenames + [d for d in dirnames
+                                 if os.path.islink(os.path.join(dirpath, d))]:
+            rel = (rel_dir / name).as_posix()
+            if not (known.fullmatch(rel) or _WORLD_EXTRA.fullmatch(rel)):
+                foreign.append(rel)
+    if foreign:
+        foreign.sort()
+        shown = ', '.join(foreign[:5]) + (f' (and {len(foreign) - 5} more)'
+                                          if len(foreign) > 5 else '')
+        raise ValueError(
+            f'--overwrite: {out} holds a synthetic world but also files the '
+            f'world does not have: {shown}; nothing was deleted. Move them '
+            'away, or pick another --out')
+
+
 def _swap_into_place(tmp: Path, out: Path) -> None:
     if out.exists():
         if out.is_dir() and not any(out.iterdir()):
             out.rmdir()
         else:
-            trash = out.parent / f'.{out.name}.old-{uuid.uuid4().hex[:8]}'
+            trash = out.parent / f'.{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}'
             os.replace(out, trash)
             os.replace(tmp, out)
             shutil.rmtree(trash, ignore_errors=True)

@@ -1,0 +1,63 @@
+"""SIGINT and SIGTERM as an exception, so that a command stops cleanly.
+
+Python turns SIGINT into ``KeyboardInterrupt``, but SIGTERM (what ``kill``,
+``timeout`` and job schedulers send) ends the process at once: no
+``finally`` runs and temporary output stays behind.  Inside
+:func:`signals_as_interrupt` both raise :class:`Interrupted` (a
+``KeyboardInterrupt``) in the main thread, so every ``try/finally`` and
+``except BaseException`` cleanup of the package (atomic writes, the
+synthetic world's temporary folder) runs; the CLI then prints one line.
+"""
+from __future__ import annotations
+
+import contextlib
+import signal
+import threading
+from typing import Iterator, Sequence
+
+HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+
+class Interrupted(KeyboardInterrupt):
+    """A command was stopped by a signal (``signum``)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signum)
+        self.signum = int(signum)
+
+    @property
+    def signal_name(self) -> str:
+        return signal.Signals(self.signum).name
+
+    @property
+    def exit_code(self) -> int:
+        """The shell's convention for death by a signal: 128 + its number."""
+        return 128 + self.signum
+
+
+@contextlib.contextmanager
+def signals_as_interrupt(signums: Sequence[int] = HANDLED_SIGNALS
+                         ) -> Iterator[None]:
+    """Raise :class:`Interrupted` on the first of ``signums``; a second
+    signal while the cleanup runs is ignored (the cleanup is short).
+
+    Outside the main thread (signal handlers can only be set there) this
+    does nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = {s: signal.getsignal(s) for s in signums}
+
+    def handler(signum, frame):
+        for s in signums:
+            signal.signal(s, signal.SIG_IGN)
+        raise Interrupted(signum)
+
+    for s in signums:
+        signal.signal(s, handler)
+    try:
+        yield
+    finally:
+        for s, old in previous.items():
+            signal.signal(s, old)

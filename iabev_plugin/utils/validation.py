@@ -1,0 +1,390 @@
+"""The validation layer every ``iabev`` command shares for bad input.
+
+Each check raises ``FileNotFoundError`` / ``ValueError`` / ``KeyError`` whose
+message names the file, key or tensor and says what was expected; the CLI
+prints it in one line (``docs/architecture.md``, "Validation").
+
+* output paths: :func:`check_output_dir`, :func:`check_output_file` (never a
+  traceback because an output is a file, a folder, or lies inside a file);
+* input files: :func:`check_input_file`, :func:`read_json`,
+  :func:`read_pickle` (the file is named when it is missing, a folder,
+  truncated or not of its format);
+* checkpoints: :func:`read_checkpoint`, :func:`checkpoint_state_dict`,
+  :func:`check_finite_state_dict`, :func:`load_state_dict_checked` (strict
+  by default: a checkpoint of another model is an error, not a log line);
+* 2D masks: :func:`rle_run_lengths`, :func:`check_rle` (COCO compressed RLE
+  whose runs must cover the image exactly), :func:`check_number`.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import re
+from pathlib import Path
+from typing import (Any, Dict, Iterable, List, Mapping, NamedTuple, Optional,
+                    Sequence, Tuple, Union)
+
+import numpy as np
+
+PathLike = Union[str, os.PathLike]
+
+# Checkpoint locations that are not local files (mmengine's other loaders).
+_URL_RE = re.compile(r'^[A-Za-z][A-Za-z0-9+.\-]*://')
+# Keys of a list shown in an error message before "... (N more)".
+SHOWN_KEYS = 5
+
+
+def short_list(items: Sequence[Any], limit: int = SHOWN_KEYS) -> str:
+    """``[a, b, c] (and 7 more)``: a list for one line of an error message."""
+    items = list(items)
+    shown = ', '.join(repr(i) if isinstance(i, str) else str(i)
+                      for i in items[:limit])
+    more = f' (and {len(items) - limit} more)' if len(items) > limit else ''
+    return f'[{shown}]{more}'
+
+
+# ------------------------------------------------------------------ paths
+def _file_ancestor(path: Path) -> Optional[Path]:
+    """The nearest existing ancestor of ``path`` that is not a folder."""
+    for parent in path.absolute().parents:
+        if parent.exists():
+            return None if parent.is_dir() else parent
+    return None
+
+
+def check_output_dir(path: PathLike, what: str = 'output folder') -> Path:
+    """An output folder must be a folder or not exist yet, and be creatable.
+
+    Raises:
+        ValueError: ``path`` is an existing file, or lies inside one (the
+            message names both; nothing is created or changed).
+    """
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f'{what} {path} is a file, expected a folder (it is '
+                         'left as it is; pick another path)')
+    blocker = _file_ancestor(path)
+    if blocker is not None:
+        raise ValueError(f'{what} {path}: {blocker} is a file, so no folder '
+                         'can be made under it')
+    return path
+
+
+def check_output_file(path: PathLike, what: str = 'output file') -> Path:
+    """An output file must not be a folder nor lie inside a file.
+
+    Raises:
+        ValueError: ``path`` is an existing folder, or an ancestor is a file.
+    """
+    path = Path(path)
+    if path.is_dir():
+        raise ValueError(f'{what} {path} is a folder, expected a file name')
+    blocker = _file_ancestor(path)
+    if blocker is not None:
+        raise ValueError(f'{what} {path}: {blocker} is a file, not a folder')
+    return path
+
+
+def check_input_file(path: PathLike, what: str = 'file') -> Path:
+    """An input file must exist and be a file.
+
+    Raises:
+        FileNotFoundError: nothing at ``path``.
+        ValueError: ``path`` is a folder.
+    """
+    path = Path(os.path.expanduser(os.fspath(path)))
+    if path.is_dir():
+        raise ValueError(f'{what} {path} is a folder, expected a file')
+    if not path.exists():
+        raise FileNotFoundError(f'{what} {path} does not exist')
+    return path
+
+
+# ------------------------------------------------------------------ files
+def read_json(path: PathLike, what: str = 'JSON file') -> Any:
+    """``json.load`` of a file, with the file named in every error.
+
+    Raises:
+        FileNotFoundError / ValueError: missing, a folder, not UTF-8, or not
+            valid JSON (truncated files included: the position is given).
+    """
+    path = check_input_file(path, what)
+    try:
+        with open(path, encoding='utf-8') as f:
+            return json.load(f)
+    except json.JSONDecodeError as err:
+        raise ValueError(f'{what} {path} is not valid JSON: {err.msg} at line '
+                         f'{err.lineno} column {err.colno} (truncated or not '
+                         'a JSON file?)') from err
+    except UnicodeDecodeError as err:
+        raise ValueError(f'{what} {path} is not a UTF-8 text file '
+                         f'({err.reason} at byte {err.start})') from err
+
+
+def read_pickle(path: PathLike, what: str = 'pickle file') -> Any:
+    """``pickle.load`` of a file, with the file named in every error.
+
+    Raises:
+        FileNotFoundError / ValueError: missing, a folder, truncated or not a
+            pickle.
+    """
+    path = check_input_file(path, what)
+    with open(path, 'rb') as f:
+        try:
+            return pickle.load(f)
+        except Exception as err:  # any garbage: EOFError, UnpicklingError, ...
+            raise ValueError(f'{what} {path} is not a readable pickle '
+                             f'({type(err).__name__}: {err}); is it truncated '
+                             'or another kind of file?') from err
+
+
+# ------------------------------------------------------------ checkpoints
+def _first_line(err: BaseException) -> str:
+    text = str(err).strip()
+    return text.splitlines()[0] if text else type(err).__name__
+
+
+def read_checkpoint(path: str, map_location: Optional[Any] = None) -> dict:
+    """Read a checkpoint: local files weights-only (mmengine's globals
+    allowed), other locations (``https://``, ``torchvision://``) through
+    mmengine's loaders.
+
+    Raises:
+        FileNotFoundError: no such file.
+        ValueError: a folder, a truncated / corrupt file, or not a dict.
+    """
+    if _URL_RE.match(str(path)):
+        from mmengine.runner.checkpoint import CheckpointLoader
+        checkpoint = CheckpointLoader.load_checkpoint(path, map_location)
+    else:
+        from iabev_plugin.engine.checkpoint import safe_torch_load
+        local = check_input_file(path, 'checkpoint')
+        try:
+            checkpoint = safe_torch_load(str(local), map_location=map_location)
+        except Exception as err:   # truncated zip, not a torch file, ...
+            raise ValueError(f'checkpoint {local} is not a readable PyTorch '
+                             f'checkpoint ({_first_line(err)}); is it '
+                             'truncated or another kind of file?') from err
+    if not isinstance(checkpoint, dict):
+        raise ValueError(f'checkpoint {path}: expected a dict (with a '
+                         f"'state_dict'), got {type(checkpoint).__name__}")
+    return checkpoint
+
+
+def checkpoint_state_dict(checkpoint: Mapping, source: str,
+                          revise_keys: Iterable[Tuple[str, str]] = (
+                              (r'^module\.', ''),)) -> Dict[str, Any]:
+    """The model weights of a checkpoint (``state_dict``, else the dict
+    itself), with ``revise_keys`` regex substitutions applied to the names.
+
+    Raises:
+        ValueError: no tensors in it.
+    """
+    import torch
+    state = checkpoint.get('state_dict', checkpoint)
+    if not isinstance(state, Mapping) or not any(
+            torch.is_tensor(v) for v in state.values()):
+        raise ValueError(f"checkpoint {source} holds no model weights (no "
+                         "'state_dict' of tensors)")
+    metadata = getattr(state, '_metadata', None)
+    out = type(state)() if isinstance(state, dict) else {}
+    for key, value in state.items():
+        for pattern, repl in revise_keys:
+            key = re.sub(pattern, repl, key)
+        out[key] = value
+    if metadata is not None:
+        out._metadata = metadata   # per-module versions, as torch saves them
+    return out
+
+
+def check_finite_state_dict(state: Mapping[str, Any], source: str) -> None:
+    """Every floating-point tensor of ``state`` must be finite.
+
+    Raises:
+        ValueError: naming the tensors that hold NaN or infinity.
+    """
+    import torch
+    bad = [k for k, v in state.items()
+           if torch.is_tensor(v) and (v.is_floating_point() or v.is_complex())
+           and not bool(torch.isfinite(v).all())]
+    if bad:
+        raise ValueError(f'{source}: {len(bad)} tensor(s) hold NaN or '
+                         f'infinite values, e.g. {short_list(bad, 3)} (weights '
+                         'of a diverged training run?)')
+
+
+class LoadReport(NamedTuple):
+    """Keys a :func:`load_state_dict_checked` call could not match."""
+    missing_keys: List[str]
+    unexpected_keys: List[str]
+
+
+def load_state_dict_checked(model, state: Mapping[str, Any], source: str,
+                            strict: bool = True, logger=None) -> LoadReport:
+    """Load ``state`` into ``model``; missing / unexpected keys are an error
+    unless ``strict=False``.
+
+    The keys compared are those ``model.load_state_dict(state, strict=False)``
+    reports, i.e. after the model's own ``_load_from_state_dict`` /
+    load-state-dict hooks ran: a model that remaps old names counts them as
+    matched.  Non-finite weights and shape mismatches are errors either way.
+
+    Args:
+        model: the receiving ``nn.Module`` (not a DDP wrapper).
+        state: name -> tensor.
+        source: what to call the weights in messages (the checkpoint path).
+        strict: refuse any missing or unexpected key.
+        logger: where a partial load (``strict=False``) is reported.
+
+    Raises:
+        ValueError: non-finite tensors, tensors of another shape, or (strict)
+            missing / unexpected keys.
+    """
+    check_finite_state_dict(state, f'checkpoint {source}')
+    name = type(model).__name__
+    try:
+        result = model.load_state_dict(state, strict=False)
+    except RuntimeError as err:   # torch reports shape mismatches even then
+        lines = [ln.strip() for ln in str(err).splitlines()[1:] if ln.strip()]
+        raise ValueError(f'checkpoint {source} does not fit the {name} model: '
+                         f'{"; ".join(lines[:2]) or _first_line(err)}'
+                         + (f' (and {len(lines) - 2} more)' if len(lines) > 2
+                            else '')) from err
+    report = LoadReport(list(result.missing_keys), list(result.unexpected_keys))
+    if report.missing_keys or report.unexpected_keys:
+        parts = []
+        if report.missing_keys:
+            parts.append(f'{len(report.missing_keys)} model key(s) missing '
+                         f'from it, e.g. {short_list(report.missing_keys, 3)}')
+        if report.unexpected_keys:
+            parts.append(f'{len(report.unexpected_keys)} key(s) the model '
+                         f'does not have, e.g. '
+                         f'{short_list(report.unexpected_keys, 3)}')
+        detail = '; '.join(parts)
+        if strict:
+            raise ValueError(
+                f'checkpoint {source} does not match the {name} model of the '
+                f'config: {detail}. Is it a checkpoint of another config? '
+                'Pass --no-strict to load only the matching weights')
+        if logger is not None:
+            logger.warning(f'partial load (--no-strict) of {source}: {detail}')
+    return report
+
+
+# ------------------------------------------------------------- RLE masks
+_RLE_FIRST, _RLE_LAST = ord('0'), ord('0') + 63
+
+
+def rle_run_lengths(counts: str) -> np.ndarray:
+    """Run lengths of a COCO compressed RLE string (pycocotools'
+    ``rleFrString``, checked): LEB128-like groups of 5-bit characters
+    offset by 48, sign-extended, runs 3, 4, ... stored relative to the run
+    two before.
+
+    Raises:
+        ValueError: an empty string, a character outside ``'0'..'o'``, a
+            string that ends inside a number, or a negative run.
+    """
+    if not isinstance(counts, str) or not counts:
+        raise ValueError(f'RLE counts must be a non-empty string, got '
+                         f'{counts!r}'[:120])
+    try:
+        raw = np.frombuffer(counts.encode('ascii'), np.uint8)
+    except UnicodeEncodeError as err:
+        raise ValueError(f'RLE counts has a non-ASCII character at position '
+                         f'{err.start}') from err
+    bad = np.flatnonzero((raw < _RLE_FIRST) | (raw > _RLE_LAST))
+    if len(bad):
+        raise ValueError(f'RLE counts has character {chr(raw[bad[0]])!r} at '
+                         f'position {bad[0]}; COCO compressed RLE uses only '
+                         "'0'..'o'")
+    c = raw.astype(np.int64) - _RLE_FIRST
+    more = (c & 0x20) != 0
+    if more[-1]:
+        raise ValueError('RLE counts ends in the middle of a number '
+                         '(truncated string?)')
+    ends = np.flatnonzero(~more)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    if (ends - starts).max() >= 12:      # > 60 bits: no run is that long
+        raise ValueError('RLE counts holds a number of more than 60 bits')
+    group = np.repeat(np.arange(len(ends)), ends - starts + 1)
+    shift = 5 * (np.arange(len(c)) - starts[group])
+    values = np.zeros(len(ends), np.int64)
+    np.add.at(values, group, (c & 0x1f) << shift)
+    negative = (c[ends] & 0x10) != 0
+    values[negative] -= np.int64(1) << (shift[ends][negative] + 5)
+    runs = values.copy()
+    runs[1::2] = np.cumsum(values[1::2])     # run m > 2 adds run m - 2
+    runs[2::2] = np.cumsum(values[2::2])
+    if (runs < 0).any():
+        m = int(np.flatnonzero(runs < 0)[0])
+        raise ValueError(f'RLE counts decodes to a negative run ({runs[m]}) '
+                         f'at run {m}')
+    return runs
+
+
+def check_rle(seg: Any, where: str,
+              image_hw: Optional[Tuple[int, int]] = None) -> Tuple[int, int]:
+    """A COCO compressed RLE mask ``{'size': [H, W], 'counts': str}`` whose
+    runs cover exactly ``H * W`` pixels (pycocotools decodes a shorter one
+    to wrong pixels without a word).
+
+    Args:
+        seg: the segmentation entry.
+        where: the file, image and instance, for the message.
+        image_hw: the image size the mask must have, if known.
+
+    Returns:
+        ``(H, W)``.
+
+    Raises:
+        ValueError: naming ``where`` and what is wrong.
+    """
+    if not isinstance(seg, Mapping) or 'size' not in seg or 'counts' not in seg:
+        raise ValueError(f'{where}: segmentation must be a COCO RLE dict with '
+                         f"'size' and 'counts', got {type(seg).__name__}")
+    size = seg['size']
+    if (not isinstance(size, (list, tuple)) or len(size) != 2
+            or not all(isinstance(v, (int, np.integer)) and not
+                       isinstance(v, bool) and v > 0 for v in size)):
+        raise ValueError(f'{where}: segmentation size must be [H, W] with '
+                         f'positive integers, got {size!r}')
+    h, w = int(size[0]), int(size[1])
+    if image_hw is not None and (h, w) != tuple(image_hw):
+        raise ValueError(f'{where}: mask size {[h, w]} differs from the image '
+                         f'size {list(image_hw)}')
+    counts = seg['counts']
+    if isinstance(counts, bytes):
+        counts = counts.decode('ascii', errors='replace')
+    try:
+        runs = rle_run_lengths(counts)
+    except ValueError as err:
+        raise ValueError(f'{where}: {err}') from err
+    total = int(runs.sum())
+    if total != h * w:
+        raise ValueError(f'{where}: RLE runs cover {total} pixels, the mask '
+                         f'size {[h, w]} has {h * w} (a mask of another image '
+                         'size, or a cut string?)')
+    return h, w
+
+
+def check_number(value: Any, where: str, low: Optional[float] = None,
+                 high: Optional[float] = None) -> float:
+    """A finite real number, within ``[low, high]`` when given.
+
+    Raises:
+        ValueError: naming ``where`` and the value.
+    """
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f'{where}: expected a number, got {value!r}') from None
+    if isinstance(value, bool) or not math.isfinite(number):
+        raise ValueError(f'{where}: expected a finite number, got {value!r}')
+    if (low is not None and number < low) or (high is not None
+                                              and number > high):
+        raise ValueError(f'{where}: expected a number in [{low}, {high}], got '
+                         f'{value!r}')
+    return number
