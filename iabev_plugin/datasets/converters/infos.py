@@ -77,23 +77,25 @@ def check_database_source(metainfo: Mapping[str, Any],
 
     A world re-rendered with the same seed has the same tokens, so stale
     infos would load and give wrong matrices (``cam2img``) without a word.
-    Infos without ``source`` (info_version < 1.2) and a ``data_root``
-    without the tables cannot be checked: a warning / nothing.
+    A ``data_root`` without the tables cannot be checked (nothing happens),
+    infos without ``source`` (info_version < 1.2) neither (a warning).
 
     Raises:
         ValueError: the calibration tables at ``data_root`` differ from the
             ones the infos were made from (the message names both).
     """
     source = metainfo.get('source')
+    version = (source.get('database_version') if isinstance(source, Mapping)
+               else metainfo.get('version'))
+    tables = Path(data_root) / str(version)
+    if not all((tables / f'{t}.json').is_file() for t in CALIBRATION_TABLES):
+        return          # only the samples are there: nothing to compare
     if not isinstance(source, Mapping):
         warnings.warn(f'{name} does not record the database it was made from '
                       f'(info_version {metainfo.get("info_version")!r} < '
                       f'{INFO_VERSION}), so it cannot be checked against '
-                      f'{data_root}; re-run `iabev create-data nuscenes`')
+                      f'{tables}; re-run `iabev create-data nuscenes`')
         return
-    tables = Path(data_root) / str(source.get('database_version'))
-    if not all((tables / f'{t}.json').is_file() for t in CALIBRATION_TABLES):
-        return          # only the samples are there: nothing to compare
     if calibration_fingerprint(tables) != source.get('calibration_fingerprint'):
         raise ValueError(
             f'{name} was made from another database than {tables}: the '

@@ -21,7 +21,8 @@ from pyquaternion import Quaternion
 from iabev_plugin.datasets.converters import create_nuscenes_infos, load_infos
 from iabev_plugin.datasets.converters.infos import (CAM_INSTANCE_KEYS,
                                                     IMAGE_KEYS, INFO_KEYS,
-                                                    INSTANCE_KEYS)
+                                                    INSTANCE_KEYS,
+                                                    calibration_fingerprint)
 from iabev_plugin.structures.boxes import transform_boxes
 from iabev_plugin.structures.classes import CAMERA_NAMES, NUSCENES_CLASSES
 
@@ -86,9 +87,12 @@ def test_layout_and_splits(nusc, infos):
     for split, data in infos.items():
         meta = data['metainfo']
         assert meta == {
-            'dataset': 'nuscenes', 'version': nusc.version, 'info_version': '1.1',
+            'dataset': 'nuscenes', 'version': nusc.version, 'info_version': '1.2',
             'categories': {c: i for i, c in enumerate(NUSCENES_CLASSES)},
-            'box_convention': 'gravity_center'}
+            'box_convention': 'gravity_center',
+            'source': {'database_version': nusc.version,
+                       'calibration_fingerprint': calibration_fingerprint(
+                           Path(nusc.dataroot) / nusc.version)}}
         # Every key frame of every scene of the devkit split, nothing else.
         names = set(splits[split])
         expected = {s['token'] for s in nusc.sample
