@@ -659,6 +659,22 @@ def test_bad_input(case, shared, tmp_path, capsys, monkeypatch):
     assert r['outcome'] == 'clear'
 
 
+def test_partial_load_is_allowed_when_asked(shared, tmp_path, capsys):
+    """The control of the strict cases: ``--no-strict`` tests the IA-BEV
+    config with the BEVDepth checkpoint (its matching weights), warning."""
+    while int(time.time()) <= int(_last_runner_end[0]):
+        time.sleep(0.05)
+    try:
+        rc = main(['test', IABEV_CFG, str(shared['ckpt']['bevdepth']),
+                   '--work-dir', str(tmp_path / 'work'), '--no-strict'])
+    finally:
+        _last_runner_end[0] = time.time()
+    assert rc == 0
+    assert 'NuScenes/mAP' in capsys.readouterr().out
+    log = next((tmp_path / 'work').glob('*/*.log')).read_text()
+    assert 'partial load (--no-strict)' in log and 'missing' in log
+
+
 def test_cases_cover_every_command_and_kind():
     from iabev_plugin.cli import COMMANDS
     commands = {c.command for c in CASES}

@@ -498,3 +498,25 @@ def test_segmentor_instances_on_synthetic_world(synthetic_infos):
     agree = (inst.labels[matched] == gt.labels_3d[inst.gt_index[matched]])
     assert agree.float().mean() > 0.8
     assert (inst.scores >= 0.3).all()
+
+
+def test_infos_of_a_rerendered_world_are_refused(tmp_path):
+    """Same seed, another image size: the tokens match, the intrinsics do
+    not; the infos' calibration fingerprint tells them apart."""
+    from iabev_plugin.datasets.converters import create_nuscenes_infos
+    from iabev_plugin.datasets.synthetic import make_synthetic_world
+    kw = dict(num_scenes=1, num_val_scenes=0, samples_per_scene=1, num_cams=6,
+              seed=2, progress=False, lidar_azimuth_bins=90)
+    world = make_synthetic_world(tmp_path / 'w', image_size=(32, 64), **kw)
+    paths = create_nuscenes_infos(world, 'v1.0-trainval', tmp_path / 'infos',
+                                  progress=False)
+
+    def dataset():
+        return NuScenesTemporalDataset(ann_file=str(paths['train']),
+                                       data_root=str(world),
+                                       cameras=('CAM_FRONT',), pipeline=[])
+    assert len(dataset()) == 1
+    make_synthetic_world(world, image_size=(48, 96), overwrite=True, **kw)
+    with pytest.raises(ValueError, match=r'nuscenes_infos_train\.pkl was made '
+                       r'from another database than .*/w/v1\.0-trainval'):
+        dataset()

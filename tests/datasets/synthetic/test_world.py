@@ -278,8 +278,23 @@ def test_output_folder_rules(tmp_path, monkeypatch):
     (out / 'junk.txt').write_text('x')
     with pytest.raises(ValueError, match='overwrite'):
         gen.make_synthetic_world(out, **kw)
-    gen.make_synthetic_world(out, overwrite=True, **kw)
-    assert not (out / 'junk.txt').exists() and (out / 'v1.0-trainval/scene.json').is_file()
+    # --overwrite replaces only a world this generator wrote: a folder of
+    # the user's files is refused and left as it is
+    with pytest.raises(ValueError, match='not a synthetic world'):
+        gen.make_synthetic_world(out, overwrite=True, **kw)
+    assert sorted(p.name for p in out.iterdir()) == ['junk.txt']
+    (out / 'junk.txt').unlink()
+    gen.make_synthetic_world(out, **kw)
+    assert gen.is_synthetic_world(out)
+    (out / 'nuscenes_infos_train.pkl').write_bytes(b'infos of this world')
+    gen.make_synthetic_world(out, overwrite=True, seed=1, **kw)
+    assert (out / 'v1.0-trainval/scene.json').is_file()
+    assert not (out / 'nuscenes_infos_train.pkl').exists()
+    (out / 'samples' / 'notes.txt').write_text('mine')
+    with pytest.raises(ValueError, match=r'samples/notes\.txt; nothing was deleted'):
+        gen.make_synthetic_world(out, overwrite=True, **kw)
+    assert (out / 'samples' / 'notes.txt').read_text() == 'mine'
+    (out / 'samples' / 'notes.txt').unlink()
 
     def boom(*a, **k):
         raise RuntimeError('disk full')
