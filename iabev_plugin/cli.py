@@ -55,7 +55,13 @@ def error_message(err: BaseException) -> str:
         message = f'{err.filename}: {err.strerror}'
     else:
         message = str(err) or type(err).__name__
-    return ' '.join(message.split('\n'))
+    lines = [ln.strip() for ln in message.strip().splitlines() if ln.strip()]
+    if any(ln.startswith('Original Traceback') for ln in lines):
+        # re-raised from a data-loader worker: its first line names the
+        # worker, its last line is the error (``ValueError: message``)
+        text = lines[-1].split(': ', 1)[-1]
+        return f'{text} ({lines[0].rstrip(".")})'
+    return ' '.join(lines)
 
 
 def main(argv: Optional[List[str]] = None) -> int:

@@ -51,10 +51,29 @@ def mask_bbox(mask: np.ndarray) -> List[float]:
     return [float(xs.min()), float(ys.min()), float(xs.max() + 1), float(ys.max() + 1)]
 
 
-def _check_entry(entry: Mapping, classes: Sequence[str], where: str) -> None:
-    """One instance entry: keys, category, finite score in [0, 1], finite
-    bbox, and an RLE mask whose runs cover its size exactly (checked on
-    write and on read; ``where`` names the file, image and instance)."""
+def check_entry_values(entry: Mapping, where: str,
+                       image_hw: Optional[Sequence[int]] = None) -> None:
+    """The values of one instance entry: a finite score in [0, 1], a finite
+    bbox, an RLE mask (of the image size, if given) whose runs cover its
+    size exactly.
+
+    Raises:
+        ValueError: naming ``where`` (file, image, instance) and the value.
+    """
+    check_number(entry['score'], f'{where}: score', 0.0, 1.0)
+    bbox = entry['bbox']
+    if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
+        raise ValueError(f'{where}: bbox must be [x1, y1, x2, y2], got {bbox}')
+    for v in bbox:
+        check_number(v, f'{where}: bbox {list(bbox)}')
+    check_rle(entry['segmentation'], where,
+              None if image_hw is None else tuple(image_hw))
+
+
+def _check_entry(entry: Mapping, classes: Sequence[str], where: str,
+                 values: bool = True) -> None:
+    """One instance entry: keys and category, and with ``values`` its
+    values (:func:`check_entry_values`)."""
     if not isinstance(entry, Mapping):
         raise ValueError(f'{where}: an instance entry must be a dict, got '
                          f'{type(entry).__name__}')
@@ -65,13 +84,8 @@ def _check_entry(entry: Mapping, classes: Sequence[str], where: str) -> None:
     if entry['category'] not in classes:
         raise ValueError(f'{where}: unknown category {entry["category"]!r}; '
                          f'expected one of {list(classes)}')
-    check_number(entry['score'], f'{where}: score', 0.0, 1.0)
-    bbox = entry['bbox']
-    if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
-        raise ValueError(f'{where}: bbox must be [x1, y1, x2, y2], got {bbox}')
-    for v in bbox:
-        check_number(v, f'{where}: bbox {list(bbox)}')
-    check_rle(entry['segmentation'], where)
+    if values:
+        check_entry_values(entry, where)
 
 
 def dump_instances2d(images: Mapping[str, Sequence[Mapping]], path: PathLike,
@@ -95,14 +109,19 @@ def dump_instances2d(images: Mapping[str, Sequence[Mapping]], path: PathLike,
         json.dump(doc, f, separators=(',', ':'))
 
 
-def load_instances2d(path: PathLike, classes: Sequence[str] = NUSCENES_CLASSES
-                     ) -> Dict[str, List[dict]]:
+def load_instances2d(path: PathLike, classes: Sequence[str] = NUSCENES_CLASSES,
+                     check_values: bool = True) -> Dict[str, List[dict]]:
     """Read a 2D instance file.
 
     Args:
         path: the JSON file.
         classes: class names the caller knows; every entry's category must
             be one of them.
+        check_values: check every entry's values too (score, bbox, RLE
+            runs: :func:`check_entry_values`, ~50 us an entry).  The
+            ``LoadInstances2D`` transform passes False and checks the
+            entries of an image when it first decodes them (a real nuScenes
+            file has millions, each data-loader worker reads the file).
 
     Returns:
         image path (relative to the data root) -> list of entries, each with
@@ -110,8 +129,9 @@ def load_instances2d(path: PathLike, classes: Sequence[str] = NUSCENES_CLASSES
 
     Raises:
         FileNotFoundError: no such file.
-        ValueError: wrong ``format`` / ``version`` key, malformed entry, or a
-            category not in ``classes`` (the message names file and class).
+        ValueError: wrong ``format`` / ``version`` key, malformed entry, a
+            category not in ``classes``, a bad value (the message names the
+            file, the image, the instance and the class / value).
     """
     path = os.fspath(path)
     doc = read_json(path, '2D instance file')
@@ -133,7 +153,8 @@ def load_instances2d(path: PathLike, classes: Sequence[str] = NUSCENES_CLASSES
                              f'instances, got {type(entries).__name__}')
         rows = []
         for i, e in enumerate(entries):
-            _check_entry(e, classes, f'{path}: images[{img!r}][{i}]')
+            _check_entry(e, classes, f'{path}: images[{img!r}][{i}]',
+                         values=check_values)
             rows.append(dict(e, label=lookup[e['category']]))
         out[img] = rows
     return out

@@ -165,11 +165,18 @@ def _segmentor_world(ctx: Ctx, edit: Callable[[dict], None]) -> List:
     return ['browse', BEVDEPTH_CFG, '--out', ctx.sb / 'x.png']
 
 
-def _first_instance(doc: dict) -> dict:
-    for entries in doc['images'].values():
-        if entries:
-            return entries[0]
-    raise AssertionError('the world has no segmentor instance')
+def _spoil_every_instance(**changes) -> Callable[[dict], None]:
+    """An edit of the segmentor file that spoils every instance (the
+    transform checks an image's entries when it first decodes them)."""
+    def edit(doc: dict) -> None:
+        for entries in doc['images'].values():
+            for entry in entries:
+                for key, value in changes.items():
+                    if key == 'counts':
+                        entry['segmentation']['counts'] = value
+                    else:
+                        entry[key] = value
+    return edit
 
 
 def _stale_world(ctx: Ctx) -> List:
@@ -384,17 +391,16 @@ CASES = [
          _stale_world, ['nuscenes_infos_train.pkl', '{sb}/world',
                         'calibration']),
     Case('browse-segmentor-short-rle', 'bad RLE',
-         lambda c: _segmentor_world(c, lambda d: _first_instance(d).update(
+         lambda c: _segmentor_world(c, _spoil_every_instance(
              segmentation=_short_rle(96, 176))),
          ['{sb}/world/instances2d/segmentor.json', 'samples/CAM_', '[0]',
           'pixels']),
     Case('browse-segmentor-bad-rle-character', 'bad RLE',
-         lambda c: _segmentor_world(c, lambda d: _first_instance(d)[
-             'segmentation'].update(counts='0\x7f1')),
+         lambda c: _segmentor_world(c, _spoil_every_instance(counts='0\x7f1')),
          ['{sb}/world/instances2d/segmentor.json', 'samples/CAM_',
           'character']),
     Case('browse-segmentor-nan-score', 'bad number',
-         lambda c: _segmentor_world(c, lambda d: _first_instance(d).update(
+         lambda c: _segmentor_world(c, _spoil_every_instance(
              score=float('nan'))),
          ['{sb}/world/instances2d/segmentor.json', 'samples/CAM_', 'score']),
     Case('browse-segmentor-truncated', 'truncated JSON',

@@ -325,7 +325,9 @@ class LoadInstances2D(BaseTransform):
     def _segmentor_table(self) -> Dict:
         if self._table is None:
             from ..instances2d import load_instances2d
-            self._table = load_instances2d(self.file, self.classes)
+            # values are checked per image, when first decoded
+            self._table = load_instances2d(self.file, self.classes,
+                                           check_values=False)
         return self._table
 
     def _decoded_segmentor_masks(self, rel_path: str,
@@ -334,15 +336,16 @@ class LoadInstances2D(BaseTransform):
         image with ``score >= score_thr`` and a non-empty mask (the crop is
         the mask within its box, in original pixels)."""
         from pycocotools import mask as mask_utils
+
+        from ..instances2d import check_entry_values
         out = []
-        for r in self._segmentor_table().get(rel_path, []):
+        for i, r in enumerate(self._segmentor_table().get(rel_path, [])):
+            # score, bbox, RLE of the image's size covering it exactly
+            check_entry_values(r, f'{self.file}: images[{rel_path!r}][{i}]',
+                               image_hw=raw_hw)
             if r['score'] < self.score_thr:
                 continue
             seg = r['segmentation']
-            if tuple(seg['size']) != tuple(raw_hw):
-                raise ValueError(
-                    f'{self.file}: mask of {rel_path} has size '
-                    f"{tuple(seg['size'])}, the image is {tuple(raw_hw)}")
             counts = seg['counts']
             rle = dict(size=list(seg['size']), counts=counts.encode('ascii')
                        if isinstance(counts, str) else counts)

@@ -24,7 +24,7 @@ def _mask(x0, y0, x1, y1):
 def _entry(cat, m, score=0.8):
     ys, xs = np.nonzero(m)
     return {'category': cat, 'score': score,
-            'bbox': [xs.min(), ys.min(), xs.max() + 1, ys.max() + 1],
+            'bbox': [int(xs.min()), int(ys.min()), int(xs.max() + 1), int(ys.max() + 1)],
             'segmentation': encode_mask(m)}
 
 
@@ -135,3 +135,32 @@ def test_make_synthetic_cli(tmp_path):
     assert len(json.loads((out / 'v1.0-trainval/sample_data.json').read_text())) == 3
     with pytest.raises(ValueError, match='--overwrite'):
         args.func(args)
+
+
+def test_entries_are_validated_on_write_and_on_read(tmp_path):
+    """A mask whose RLE runs cover fewer pixels than its size would decode to
+    wrong pixels; NaN scores and bad strings are refused with the file, the
+    image and the instance named."""
+    m = _mask(2, 3, 10, 9)
+    short = dict(encode_mask(m[:-1]), size=[H, W])      # runs of H-1 rows
+    images = {'samples/CAM_FRONT/a.jpg': [_entry('car', m),
+                                          dict(_entry('car', m), segmentation=short)]}
+    with pytest.raises(ValueError, match=r"inst\.json \(being written\): "
+                       r"images\['samples/CAM_FRONT/a\.jpg'\]\[1\]: RLE runs cover"):
+        dump_instances2d(images, tmp_path / 'inst.json')
+    assert not (tmp_path / 'inst.json').exists()
+    for bad, pattern in ((dict(_entry('car', m), score=float('nan')), 'score'),
+                         (dict(_entry('car', m), bbox=[0, 0, 1, None]), 'bbox'),
+                         (dict(_entry('car', m), segmentation=short), 'RLE runs'),
+                         (dict(_entry('car', m), segmentation={
+                             'size': [H, W], 'counts': 'P0~'}), "'~'")):
+        path = tmp_path / 'file.json'
+        path.write_text(json.dumps({
+            'format': FORMAT_NAME, 'version': 1, 'classes': list(NUSCENES_CLASSES),
+            'images': {'samples/CAM_BACK/b.jpg': [_entry('car', m), bad]}}))
+        with pytest.raises(ValueError, match=r"file\.json: images\['samples/"
+                           rf"CAM_BACK/b\.jpg'\]\[1\]: .*{pattern}"):
+            load_instances2d(path)
+        # the transform reads the structure only and checks values per image
+        assert len(load_instances2d(path, check_values=False)
+                   ['samples/CAM_BACK/b.jpg']) == 2
