@@ -280,15 +280,15 @@ def _truncate_segmentor(ctx: Ctx) -> List:
 
 CASES = [
     # ------------------------------------------------------ make-synthetic
-    Case('make-synthetic-overwrite-user-folder', 'data loss',
+    Case('make-synthetic-overwrite-user-folder', 'overwrite of user files',
          lambda c: ['make-synthetic', '--out', _user_folder(c), '--overwrite',
                     *TINY_WORLD_ARGS],
          ['{sb}/thesis', 'not a synthetic world']),
-    Case('make-synthetic-overwrite-world-with-user-file', 'data loss',
+    Case('make-synthetic-overwrite-world-with-user-file', 'overwrite of user files',
          lambda c: ['make-synthetic', '--out', _world_with(c, 'notes.md'),
                     '--overwrite', *TINY_WORLD_ARGS],
          ['{sb}/world', 'notes.md']),
-    Case('make-synthetic-overwrite-a-file', 'data loss',
+    Case('make-synthetic-overwrite-a-file', 'overwrite of user files',
          lambda c: ['make-synthetic', '--out', c.write('data.txt', 'mine'),
                     '--overwrite', *TINY_WORLD_ARGS],
          ['{sb}/data.txt', 'is a file']),
@@ -516,7 +516,7 @@ CASES = [
                     '--out', c.sb / 'metrics'],
          ['{sb}/nus/v1.0-trainval/scene.json', 'not valid JSON']),
     # ---------------------------------------------------------------- demo
-    Case('demo-data-root-holds-user-files', 'data loss',
+    Case('demo-data-root-holds-user-files', 'overwrite of user files',
          lambda c: _demo(c, _user_folder(c), '--work-dir', c.sb / 'work'),
          ['{sb}/thesis', 'no synthetic world']),
     Case('demo-world-of-other-parameters', 'stale info file',
