@@ -78,7 +78,7 @@ def latest_checkpoint(work_dir: str) -> str:
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
     from ..engine.distributed import prepare_cpu_distributed
-    from ..utils.validation import check_input_file, check_output_dir
+    from ..utils.validation import check_input_file, check_output_dir, is_url
     from ._config import build_runner, check_train_schedule, load_config
 
     cfg = load_config(args.config, args.cfg_options, args.work_dir)
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     elif args.resume is not None:
         check_input_file(args.resume, '--resume: checkpoint')
         cfg.resume, cfg.load_from = True, args.resume
-    elif cfg.get('load_from'):
+    elif cfg.get('load_from') and not is_url(cfg.load_from):
         check_input_file(cfg.load_from, 'load_from: checkpoint')
     runner = build_runner(cfg)
     runner.train()

@@ -1,6 +1,7 @@
 """Hooks of the training engine."""
 from __future__ import annotations
 
+import functools
 from typing import Dict, List, Optional
 
 import numpy as np
@@ -76,6 +77,32 @@ def _fmt(value) -> str:
         return repr(value)
 
 
+_ADVICE = ('Lower the learning rate (optim_wrapper.optimizer.lr) or clip '
+           'gradients (optim_wrapper.clip_grad)')
+
+
+def _non_finite_state(runner) -> List[str]:
+    """Names of the model's floating-point parameters / buffers that hold
+    NaN or inf (all-reduced under DDP: ['<another rank>'] when only another
+    replica is affected, so that every rank stops together)."""
+    from mmengine.dist import all_reduce, get_world_size
+    from mmengine.model import is_model_wrapper
+    model = runner.model.module if is_model_wrapper(runner.model) \
+        else runner.model
+    tensors = [(n, t) for n, t in model.state_dict(keep_vars=False).items()
+               if torch.is_tensor(t) and t.is_floating_point()]
+    if not tensors:
+        return []
+    finite = torch.stack([torch.isfinite(t).all() for _, t in tensors])
+    bad = [n for (n, _), ok in zip(tensors, finite.tolist()) if not ok]
+    if get_world_size() > 1:
+        flag = torch.tensor(float(bool(bad)), device=tensors[0][1].device)
+        all_reduce(flag, op='max')
+        if flag.item() > 0 and not bad:
+            bad = ['<another rank>']
+    return bad
+
+
 class _StepGuard:
     """Wraps one optim wrapper's ``backward`` / ``step`` (instance
     attributes): a non-finite loss or gradient skips ``optimizer.step``
@@ -95,13 +122,24 @@ class _StepGuard:
         self.check_grads = not isinstance(wrapper, AmpOptimWrapper)
         self.loss_finite = True       # of every backward since the last step
         self.skipped: Optional[str] = None   # why the last step was skipped
+        # what was there before (mmengine's parameter schedulers put a
+        # call-counting ``step`` on the wrapper instance), put back by remove
+        self._saved = {name: wrapper.__dict__.get(name)
+                       for name in ('backward', 'step')}
         self._backward, self._step = wrapper.backward, wrapper.step
-        wrapper.backward, wrapper.step = self.backward, self.step
+        # functools.wraps keeps the attributes of the wrapped callables (the
+        # schedulers look for ``step._with_counter``)
+        wrapper.backward = functools.wraps(self._backward)(
+            lambda loss, **kwargs: self.backward(loss, **kwargs))
+        wrapper.step = functools.wraps(self._step)(
+            lambda **kwargs: self.step(**kwargs))
 
     def remove(self) -> None:
-        # drop the instance attributes: the class methods show through again
-        for name in ('backward', 'step'):
-            self.wrapper.__dict__.pop(name, None)
+        for name, saved in self._saved.items():
+            if saved is None:
+                self.wrapper.__dict__.pop(name, None)   # the class method again
+            else:
+                setattr(self.wrapper, name, saved)
 
     def backward(self, loss: torch.Tensor, **kwargs) -> None:
         self.loss_finite &= _is_finite(loss)
@@ -157,10 +195,12 @@ class NonFiniteGuardHook(Hook):
     * an iteration whose loss or gradients are not finite does not update
       the weights (the optimizer step is skipped, with a warning naming the
       iteration and the loss terms);
-    * after more than ``max_skipped_steps`` such iterations in a run,
-      training stops with :class:`NonFiniteLossError` naming the iteration
-      and the non-finite loss terms, before any checkpoint of that
-      iteration is written;
+    * after more than ``max_skipped_steps`` such iterations in a run, or as
+      soon as one left NaN / inf in the model (batch-norm statistics of a
+      non-finite forward pass: no later iteration could be finite), training
+      stops with :class:`NonFiniteLossError` naming the iteration and the
+      non-finite loss terms, before any checkpoint of that iteration is
+      written;
     * a checkpoint whose weights hold NaN / inf is never written (e.g. batch
       norm statistics poisoned by a NaN forward pass).
 
@@ -227,9 +267,16 @@ class NonFiniteGuardHook(Hook):
                 f'training stopped: {detail}; this is non-finite iteration '
                 f'{self.num_skipped} of at most max_skipped_steps='
                 f'{self.max_skipped_steps} (NonFiniteGuardHook). No '
-                'checkpoint of this state was written. Lower the learning '
-                'rate (optim_wrapper.optimizer.lr) or clip gradients '
-                '(optim_wrapper.clip_grad)')
+                f'checkpoint of this state was written. {_ADVICE}')
+        poisoned = _non_finite_state(runner)
+        if poisoned:
+            # e.g. batch-norm statistics of the non-finite forward pass:
+            # every later iteration would be non-finite too
+            raise NonFiniteLossError(
+                f'training stopped: {detail}; after it the model holds NaN / '
+                f'inf in {len(poisoned)} tensor(s), e.g. {poisoned[:3]}, so '
+                'skipping more steps cannot recover. No checkpoint of this '
+                f'state was written. {_ADVICE}')
         runner.logger.warning(
             f'{detail}: the weights were not updated (skipped step '
             f'{self.num_skipped} of at most {self.max_skipped_steps})')
@@ -246,6 +293,4 @@ class NonFiniteGuardHook(Hook):
             raise NonFiniteLossError(
                 f'training stopped at iteration {runner.iter + 1}: refusing to '
                 f'save a checkpoint, {len(bad)} weight tensor(s) hold NaN or '
-                f'infinite values, e.g. {bad[:3]}{history}. Lower the '
-                'learning rate (optim_wrapper.optimizer.lr) or clip gradients '
-                '(optim_wrapper.clip_grad)')
+                f'infinite values, e.g. {bad[:3]}{history}. {_ADVICE}')

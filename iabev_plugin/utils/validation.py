@@ -141,6 +141,11 @@ def read_pickle(path: PathLike, what: str = 'pickle file') -> Any:
 
 
 # ------------------------------------------------------------ checkpoints
+def is_url(path: Any) -> bool:
+    """``https://...``, ``torchvision://...``: not a local file."""
+    return bool(_URL_RE.match(str(path)))
+
+
 def _first_line(err: BaseException) -> str:
     text = str(err).strip()
     return text.splitlines()[0] if text else type(err).__name__
@@ -155,7 +160,7 @@ def read_checkpoint(path: str, map_location: Optional[Any] = None) -> dict:
         FileNotFoundError: no such file.
         ValueError: a folder, a truncated / corrupt file, or not a dict.
     """
-    if _URL_RE.match(str(path)):
+    if is_url(path):
         from mmengine.runner.checkpoint import CheckpointLoader
         checkpoint = CheckpointLoader.load_checkpoint(path, map_location)
     else:

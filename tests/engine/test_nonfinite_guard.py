@@ -110,15 +110,33 @@ def test_zero_skips_stop_at_the_first(tmp_path):
     assert not list(tmp_path.glob('*.pth'))
 
 
+def test_a_step_that_poisons_the_model_stops_at_once(tmp_path):
+    """A non-finite forward pass that left NaN in the model (batch-norm
+    statistics do that) cannot recover: stop there, skips left or not."""
+    model = _Model()
+    runner = _runner(tmp_path, model, max_iters=6, max_skipped_steps=3,
+                     interval=1)
+
+    def poison(module, args):            # before the forward of iteration 2
+        if module.calls == 1:
+            module.lin.bias.data.fill_(float('nan'))
+    model.register_forward_pre_hook(poison)
+    with pytest.raises(NonFiniteLossError,
+                       match=r"iteration 2.*holds NaN / inf in 1 tensor.*lin\.bias"):
+        runner.train()
+    assert [p.name for p in tmp_path.glob('*.pth')] == ['iter_1.pth']
+
+
 def test_no_checkpoint_of_non_finite_weights(tmp_path):
     model = _Model()
+    model.register_buffer('stat', torch.zeros(1))   # not in the loss
     runner = _runner(tmp_path, model, max_iters=2, interval=2)
 
-    def poison(module, args, output):   # e.g. batch-norm stats of a NaN pass
+    def poison(module, args, output):
         if module.calls == 2:
-            module.lin.bias.data.fill_(float('inf'))
+            module.stat.fill_(float('inf'))
     model.register_forward_hook(poison)
-    with pytest.raises(NonFiniteLossError, match=r"refusing to save.*lin\.bias"):
+    with pytest.raises(NonFiniteLossError, match=r"refusing to save.*'stat'"):
         runner.train()
     assert not list(tmp_path.glob('*.pth'))
 
@@ -135,3 +153,14 @@ def test_guard_is_removed_after_training(tmp_path):
     runner.train()
     assert 'step' not in vars(runner.optim_wrapper)
     assert 'backward' not in vars(runner.optim_wrapper)
+
+
+def test_guard_keeps_the_schedulers_step_counter(tmp_path, recwarn):
+    """mmengine's parameter schedulers count ``optim_wrapper.step`` calls
+    (an instance attribute): the guard wraps it and puts it back."""
+    runner = _runner(tmp_path, _Model(bad={1: 'loss'}), max_iters=3)
+    runner.param_schedulers = [dict(type='LinearLR', start_factor=0.5,
+                                    by_epoch=False, begin=0, end=3)]
+    runner.train()
+    assert not [w for w in recwarn if 'overridden' in str(w.message)]
+    assert getattr(vars(runner.optim_wrapper)['step'], '_with_counter', False)
