@@ -22,7 +22,6 @@ SIDE_GAP = 8          # pixels between the camera mosaic and the BEV
 MIN_BEV_PIXELS = 400  # the BEV is as tall as the camera rows, at least this
 HEADER_HEIGHT = 34    # title strip over the whole picture
 HEADER_TEXT_SCALE = 0.6
-IMAGE_SUFFIXES = ('.png', '.jpg', '.jpeg')
 
 
 def add_parser(sub) -> None:
@@ -56,10 +55,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.scale > 0:   # NaN included
         raise ValueError(f'--scale: expected a positive number, got '
                          f'{args.scale}')
+    import cv2
     out = check_output_file(args.out, '--out')
-    if out.suffix.lower() not in IMAGE_SUFFIXES:
-        raise ValueError(f'--out {out}: expected a picture file name ending '
-                         f'in one of {list(IMAGE_SUFFIXES)}')
+    if not cv2.haveImageWriter(str(out)):
+        raise ValueError(f'--out {out}: expected a picture file name such as '
+                         'x.png or x.jpg (OpenCV writes no such format)')
     cfg = load_config(args.config, args.cfg_options)
     init_default_scope(cfg.get('default_scope', 'iabev'))
     key = f'{args.split}_dataloader'

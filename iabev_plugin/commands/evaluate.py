@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import tempfile
 from pathlib import Path
 from iabev_plugin.evaluation.nuscenes_metric import (
@@ -57,12 +58,16 @@ def evaluate_file_devkit(results_json: str, data_root: str, version: str,
     from iabev_plugin.utils.validation import (check_input_file,
                                                check_output_dir)
     from iabev_plugin.evaluation.nuscenes_format import load_results_json
+    from iabev_plugin.utils.io import remove_stale_temporaries
     check_input_file(results_json, 'results file')
     load_results_json(results_json)     # its layout, with the file named
     out = check_output_dir(out_dir, '--out')
     out.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=out.parent,
-                                     prefix=f'.{out.name}.devkit-') as tmp:
+    # the temporary folders of evaluations that were killed (SIGKILL)
+    remove_stale_temporaries(
+        out.parent, rf'\.{re.escape(out.name)}\.devkit-(?P<pid>\d+)-\w+')
+    with tempfile.TemporaryDirectory(
+            dir=out.parent, prefix=f'.{out.name}.devkit-{os.getpid()}-') as tmp:
         summary = run_devkit_eval(results_json, data_root, version, eval_set,
                                   tmp)
         out.mkdir(exist_ok=True)
