@@ -322,7 +322,9 @@ class LoadInstances2D(BaseTransform):
     def _segmentor_table(self) -> Dict:
         if self._table is None:
             from ..instance_files import load_instances2d
-            self._table = load_instances2d(self.file, self.classes)
+            # values are checked per image, when first decoded
+            self._table = load_instances2d(self.file, self.classes,
+                                           check_values=False)
         return self._table
 
     def _decoded_segmentor_masks(self, rel_path: str,
@@ -333,13 +335,14 @@ class LoadInstances2D(BaseTransform):
         :class:`~iabev_plugin.models.depth.InstanceParser` is the one place
         that filters instances by score."""
         from pycocotools import mask as mask_utils
+
+        from ..instance_files import check_entry_values
         out = []
-        for r in self._segmentor_table().get(rel_path, []):
+        for i, r in enumerate(self._segmentor_table().get(rel_path, [])):
+            # score, bbox, RLE of the image's size covering it exactly
+            check_entry_values(r, f'{self.file}: images[{rel_path!r}][{i}]',
+                               image_hw=raw_hw)
             seg = r['segmentation']
-            if tuple(seg['size']) != tuple(raw_hw):
-                raise ValueError(
-                    f'{self.file}: mask of {rel_path} has size '
-                    f"{tuple(seg['size'])}, the image is {tuple(raw_hw)}")
             counts = seg['counts']
             rle = dict(size=list(seg['size']), counts=counts.encode('ascii')
                        if isinstance(counts, str) else counts)
