@@ -90,6 +90,10 @@ def _train_and_test(config: str, work_dir: str, data_root: str, seed: int,
                                         interval=cfg.train_cfg.max_iters,
                                         by_epoch=False, max_keep_ckpts=1)
     cfg.load_from = load_from
+    # IA-BEV arms load a BEVDepth checkpoint: their SPM decoders, stereo
+    # matcher and stride-4 neck branch are new (missing keys by design); every
+    # BEVDepth weight lands in place (tests/models/detectors/test_iabev.py)
+    cfg.load_strict = False
     cfg.resume = False
     t0 = time.time()
     runner = build_runner(cfg)
@@ -233,12 +237,24 @@ def run_ablation(out: str = 'benchmarks/results/fidelity.json',
         cfg_options: overrides applied to every arm (e.g. a reading).
     """
     from iabev_plugin.apis.demo import ensure_synthetic_dataset
+    from iabev_plugin.utils.validation import (check_input_file,
+                                               check_output_dir,
+                                               check_output_file)
+    check_output_file(out, '--out')
+    check_output_dir(work_dir, '--work-dir')
+    check_output_dir(data_dir, '--data-dir')
     pre = dict(PRETRAIN_WORLD, **(pretrain_world or {}))
     ev = dict(EVAL_WORLD, **(eval_world or {}))
     if (pre['seed'], pre['num_scenes']) == (ev['seed'], ev['num_scenes']):
         raise ValueError('ablate: the pre-training world must differ from the '
                          f'evaluation world (both seed {ev["seed"]})')
     arms = dict(ARMS if arms is None else arms)
+    for name, config in [('warm start', warm_start_config), *arms.items()]:
+        check_input_file(config, f'config of {name}')
+    if iters < 1:
+        raise ValueError(f'ablate: --iters must be >= 1, got {iters}')
+    if not seeds:
+        raise ValueError('ablate: --seeds: give at least one seed')
     seeds = [int(s) for s in seeds]
     pre_root, ev_root = world_root(data_dir, pre), world_root(data_dir, ev)
     state_path = osp.join(work_dir, 'ablation_state.json')

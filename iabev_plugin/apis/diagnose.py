@@ -24,7 +24,11 @@ def diagnose_stereo(config: str, checkpoint: str, data_root: Optional[str] = Non
     from iabev_plugin.registry import DATASETS, MODELS
     from iabev_plugin.utils import atomic_write
     from iabev_plugin.utils.config import load_config
+    from iabev_plugin.utils.validation import check_input_file, check_output_file
 
+    check_input_file(checkpoint, 'checkpoint')
+    if out:
+        check_output_file(out, '--out')
     cfg = load_config(config, cfg_options)
     if data_root is not None:
         set_data_root(cfg, cfg.get('data_root', data_root), data_root)

@@ -50,7 +50,8 @@ TINY_WORLD_ARGS = ['--scenes', '1', '--samples-per-scene', '1', '--cams', '1',
                    '--image-size', '32', '64', '--no-progress']
 REPORT = os.environ.get('IABEV_BAD_INPUT_REPORT')
 COMMAND_NAMES = ('make-synthetic', 'convert-instances', 'create-data', 'browse',
-                 'train', 'test', 'evaluate', 'demo')
+                 'train', 'test', 'evaluate', 'demo', 'ablate',
+                 'diagnose-stereo')
 _last_runner_end = [0.0]
 
 # Outcome classes, worst first (the table).
@@ -485,6 +486,32 @@ CASES = [
     Case('test-work-dir-is-a-file', 'output path is a file',
          lambda c: ['test', BEVDEPTH_CFG, c.shared['ckpt']['bevdepth'],
                     '--work-dir', c.write('wd', 'x')], ['{sb}/wd', 'is a file']),
+    # ------------------------------------------------------------- ablate
+    Case('ablate-unknown-arm', 'unknown key',
+         lambda c: ['ablate', '--arms', 'baseline', 'spm_plus',
+                    '--work-dir', c.sb / 'w', '--data-dir', c.sb / 'd'],
+         ['--arms', 'spm_plus']),
+    Case('ablate-same-world-twice', 'bad number',
+         lambda c: ['ablate', '--pretrain-seed', '0', '--eval-seed', '0',
+                    '--work-dir', c.sb / 'w', '--data-dir', c.sb / 'd',
+                    '--out', c.sb / 'f.json'],
+         ['must differ'], allow_new=['w']),
+    Case('ablate-out-inside-a-file', 'output path inside a file',
+         lambda c: ['ablate', '--out', c.write('f', 'x') / 'r.json',
+                    '--work-dir', c.sb / 'w', '--data-dir', c.sb / 'd'],
+         ['{sb}/f']),
+    Case('ablate-zero-iterations', 'bad number',
+         lambda c: ['ablate', '--iters', '0', '--work-dir', c.sb / 'w',
+                    '--data-dir', c.sb / 'd', '--out', c.sb / 'f.json'],
+         ['--iters'], allow_new=['w']),
+    # ---------------------------------------------------- diagnose-stereo
+    Case('diagnose-stereo-missing-checkpoint', 'missing input',
+         lambda c: ['diagnose-stereo', IABEV_CFG, c.sb / 'nope.pth'],
+         ['{sb}/nope.pth']),
+    Case('diagnose-stereo-model-without-stereo', 'wrong file content',
+         lambda c: ['diagnose-stereo', BEVDEPTH_CFG,
+                    c.shared['ckpt']['bevdepth']], ['no stereo'],
+         runner=True),
     # ------------------------------------------------------------ evaluate
     Case('evaluate-out-is-a-file', 'output path is a file',
          lambda c: _evaluate(c, out=c.write('m', 'x').name),
