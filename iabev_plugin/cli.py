@@ -19,6 +19,7 @@ COMMANDS = (
     'test',
     'evaluate',
     'demo',
+    'export',
 )
 
 

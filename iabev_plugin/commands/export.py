@@ -1,0 +1,70 @@
+"""``iabev export CONFIG CHECKPOINT --out DIR``: ONNX export + onnxruntime
+parity (:mod:`iabev_plugin.deploy.onnx_export`)."""
+from __future__ import annotations
+
+import argparse
+
+from mmengine.config import DictAction
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        'export', help='export a checkpoint to ONNX and check onnxruntime '
+                       'against PyTorch',
+        description='Write DIR/model.onnx (the inference graph: images of '
+                    'both frames, camera geometry and, for IA-BEV, the '
+                    'per-cell 2D object map in; raw head maps and decoded '
+                    'top-K candidates out) and DIR/parity.json (onnxruntime '
+                    'vs PyTorch eager on K samples of the test split: max '
+                    'abs / rel difference per output, mAP and NDS of both).')
+    p.add_argument('config')
+    p.add_argument('checkpoint')
+    p.add_argument('--out', required=True, metavar='DIR',
+                   help='output folder (new, empty or a previous export)')
+    p.add_argument('--opset', type=int, default=18,
+                   help='ONNX opset (>= 18; default: %(default)s)')
+    p.add_argument('--samples', type=int, default=8, metavar='K',
+                   help='test-split samples of the parity run (default: '
+                        '%(default)s)')
+    p.add_argument('--threads', type=int, default=None,
+                   help='onnxruntime intra-op threads (default: torch\'s)')
+    p.add_argument('--cfg-options', nargs='+', action=DictAction)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import iabev_plugin  # noqa: F401
+    from iabev_plugin.deploy.onnx_export import PARITY_FILE, export_model
+
+    record = export_model(args.config, args.checkpoint, args.out,
+                          opset=args.opset, samples=args.samples,
+                          cfg_options=args.cfg_options, threads=args.threads)
+    print(format_parity(record))
+    print(f'written: {args.out}/model.onnx, {args.out}/{PARITY_FILE}')
+    if not record['passed']:
+        print('parity targets NOT met (see parity.json)')
+        return 1
+    return 0
+
+
+def format_parity(record: dict) -> str:
+    """A short table of the parity record."""
+    lines = [f"{record['model']}: {record['samples']} samples, opset "
+             f"{record['opset']}, export {record['export_seconds']:.1f} s",
+             f"{'output':<20} {'max abs':>10} {'max rel':>10}"]
+    for name, stats in record['outputs'].items():
+        lines.append(f"{name:<20} {stats['max_abs']:>10.2e} "
+                     f"{stats['max_rel']:>10.2e}")
+    dec = record['decoded']
+    lines.append(f"decoded: {dec['matched_fraction']:.4f} of the candidates "
+                 f"matched, boxes max abs {dec['boxes_max_abs']:.2e}, "
+                 f"scores max abs {dec['scores_max_abs']:.2e}")
+    m = record['metrics']
+    lines.append(f"mAP eager {m['eager']['mAP']:.4f} onnxruntime "
+                 f"{m['onnxruntime']['mAP']:.4f} | NDS eager "
+                 f"{m['eager']['NDS']:.4f} onnxruntime "
+                 f"{m['onnxruntime']['NDS']:.4f}")
+    lines.append(f"targets (head max abs <= {record['targets']['head_max_abs']}"
+                 f", |mAP diff| <= {record['targets']['map_abs']}): "
+                 f"{'met' if record['passed'] else 'NOT met'}")
+    return '\n'.join(lines)
