@@ -47,12 +47,18 @@ class LSSViewTransformer(BaseModule):
     def voxel_index(self, feat_hw, cam2img: torch.Tensor, img_aug: torch.Tensor,
                     cam2bev: torch.Tensor) -> torch.Tensor:
         """(B, N, D, H, W) flat BEV cell of every lifted point, batch offset
-        included (``b * Y * X + iy * X + ix``), -1 outside the grid."""
-        device, dtype = cam2img.device, torch.float32
+        included (``b * Y * X + iy * X + ix``), -1 outside the grid.
+
+        The geometry is float64: a cell index is a ``floor``, and float32
+        rounding puts a few points per sample on the other side of a cell
+        boundary than the exact geometry (about 4 in 2.4M entries on 20
+        demo-world samples), so any other computation of the same points
+        (the ONNX graph, ``iabev_plugin.deploy``) would disagree there."""
+        device, dtype = cam2img.device, torch.float64
         pixels = feature_pixel_centers(feat_hw, self.feat_stride, device, dtype)
         depths = depth_bin_centers(self.depth_bins, device, dtype)
-        pts = frustum_points(pixels, depths, cam2img.float(), img_aug.float(),
-                             cam2bev.float())
+        pts = frustum_points(pixels, depths, cam2img.to(dtype),
+                             img_aug.to(dtype), cam2bev.to(dtype))
         idx = voxel_indices(pts, self.bev['x'], self.bev['y'], self.bev['z'])
         batch = cam2img.shape[0]
         offset = torch.arange(batch, device=device).view(-1, 1, 1, 1, 1) \
