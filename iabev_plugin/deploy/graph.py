@@ -570,45 +570,68 @@ class ExportableDetector(nn.Module):
     # -------------------------------------------------------------- decode --
     def decode_topk(self, preds: Sequence[Dict[str, Tensor]]
                     ) -> Tuple[Tensor, ...]:
-        """CenterPointBBoxCoder.decode up to its filtering, per task; the
-        filter becomes the ``det_valid`` mask (module docstring)."""
+        """CenterPointBBoxCoder.decode up to its filtering, for every task;
+        the filter becomes the ``det_valid`` mask (module docstring).  When
+        every task keeps the same K (the usual case), the tasks are decoded
+        together: one gather of all regression maps, the same formulas."""
         head = self.model.bbox_head
         coder = head.bbox_coder
-        outs: List[List[Tensor]] = [[] for _ in DET_OUTPUTS]
+        scores, flats = [], []
         for t, pred in enumerate(preds):
-            pred = {k: v.float() for k, v in pred.items()}
-            heatmap = pred['heatmap'].sigmoid()
-            batch, num_cls, size_y, size_x = heatmap.shape
-            k = self.task_topk[t]
-            scores, flat = heatmap.reshape(batch, -1).topk(k, dim=1)
-            labels = flat // (size_y * size_x)
-            pos = flat % (size_y * size_x)
+            heatmap = pred['heatmap'].float().sigmoid()
+            s, f = heatmap.reshape(heatmap.shape[0], -1).topk(
+                self.task_topk[t], dim=1)
+            scores.append(s)
+            flats.append(f)
+        if len(set(self.task_topk)) > 1:
+            parts = [self._decode_tasks([p], [s], [f], [t])
+                     for t, (p, s, f) in enumerate(zip(preds, scores, flats))]
+            return tuple(torch.cat(v, 1) for v in zip(*parts))
+        return self._decode_tasks(preds, scores, flats,
+                                  list(range(len(preds))))
 
-            def gather(feat: Tensor) -> Tensor:
-                feat = feat.reshape(batch, feat.shape[1], -1)
-                idx = pos[:, None, :].expand(-1, feat.shape[1], -1)
-                return feat.gather(2, idx).transpose(1, 2)
-
-            reg = pred['reg']
-            cell = torch.stack([pos % size_x, pos // size_x], -1).to(reg.dtype)
-            xy = ((cell + gather(reg)) * reg.new_tensor(coder.cell_size)
-                  + reg.new_tensor(coder.origin))
-            dims = gather(pred['dim'])
-            dims = dims.exp() if coder.norm_bbox else dims
-            sin_cos = gather(pred['rot'])
-            yaw = torch.atan2(sin_cos[..., 0:1], sin_cos[..., 1:2])
-            parts = [xy, gather(pred['height']), dims, yaw]
-            if coder.with_velocity:
-                parts.append(gather(pred['vel']))
-            boxes = torch.cat(parts, -1)
-            keep = scores > coder.score_threshold
-            if coder.post_center_range is not None:
-                rng = boxes.new_tensor(coder.post_center_range)
-                keep = keep & ((boxes[..., :3] >= rng[:3])
-                               & (boxes[..., :3] <= rng[3:])).all(-1)
-            global_labels = torch.as_tensor(head._task_global_labels[t],
-                                            device=labels.device)
-            for lst, value in zip(outs, (boxes, scores, global_labels[labels],
-                                         keep, flat)):
-                lst.append(value)
-        return tuple(torch.cat(v, 1) for v in outs)
+    def _decode_tasks(self, preds: Sequence[Dict[str, Tensor]],
+                      scores: Sequence[Tensor], flats: Sequence[Tensor],
+                      tasks: Sequence[int]) -> Tuple[Tensor, ...]:
+        """Decode the top-K of tasks with equal K together: scores / flats
+        (B, K) per task -> the DET_OUTPUTS, (B, T*K, ...) task-major."""
+        head = self.model.bbox_head
+        coder = head.bbox_coder
+        keys = [k for k in ('reg', 'height', 'dim', 'rot', 'vel')
+                if k in head.reg_keys]
+        score = torch.stack(list(scores), 1)                      # (B, T, K)
+        flat = torch.stack(list(flats), 1)
+        batch, num_t, k = score.shape
+        size_y, size_x = preds[0]['heatmap'].shape[-2:]
+        pos = flat % (size_y * size_x)
+        maps = torch.stack([torch.cat([p[n].float() for n in keys], 1)
+                            for p in preds], 1)            # (B, T, R, Y, X)
+        num_r = maps.shape[2]
+        code = maps.reshape(batch, num_t, num_r, -1).gather(
+            3, pos[:, :, None, :].expand(-1, -1, num_r, -1)).transpose(2, 3)
+        cell = torch.stack([pos % size_x, pos // size_x], -1).to(code.dtype)
+        xy = ((cell + code[..., 0:2]) * code.new_tensor(coder.cell_size)
+              + code.new_tensor(coder.origin))
+        dims = code[..., 3:6].exp() if coder.norm_bbox else code[..., 3:6]
+        yaw = torch.atan2(code[..., 6:7], code[..., 7:8])
+        parts = [xy, code[..., 2:3], dims, yaw]
+        if coder.with_velocity:
+            parts.append(code[..., 8:10])
+        boxes = torch.cat(parts, -1)                       # (B, T, K, code)
+        keep = score > coder.score_threshold
+        if coder.post_center_range is not None:
+            rng = boxes.new_tensor(coder.post_center_range)
+            keep = keep & ((boxes[..., :3] >= rng[:3])
+                           & (boxes[..., :3] <= rng[3:])).all(-1)
+        # class index: task t's local label l -> its global class
+        width = max(len(head._task_global_labels[t]) for t in tasks)
+        table = torch.tensor(
+            [head._task_global_labels[t][i] if i < len(
+                head._task_global_labels[t]) else -1
+             for t in tasks for i in range(width)], device=flat.device)
+        local = flat // (size_y * size_x)
+        task_row = torch.arange(num_t, device=flat.device).view(1, -1, 1)
+        labels = table[task_row * width + local]
+        return (boxes.reshape(batch, num_t * k, -1),
+                score.reshape(batch, -1), labels.reshape(batch, -1),
+                keep.reshape(batch, -1), flat.reshape(batch, -1))

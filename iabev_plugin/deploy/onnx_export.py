@@ -160,7 +160,8 @@ def _pad_example(inputs: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
 def export_onnx(wrapper: ExportableDetector,
                 example: Dict[str, torch.Tensor], path: str,
                 opset: int = DEFAULT_OPSET,
-                metadata: Optional[dict] = None) -> None:
+                metadata: Optional[dict] = None,
+                optimize: bool = True) -> None:
     """``torch.onnx.export(dynamo=True)`` of ``wrapper`` on ``example``
     (batch >= 2) with a dynamic batch and number of objects, checked with
     ``onnx.checker``; ``metadata`` goes into the model's metadata_props
@@ -180,7 +181,7 @@ def export_onnx(wrapper: ExportableDetector,
             input_names=names, output_names=wrapper.output_names(),
             opset_version=opset, dynamo=True,
             dynamic_shapes=_dynamic_shapes(names), external_data=False,
-            optimize=True, verbose=False)
+            optimize=optimize, verbose=False)
     proto = onnx.load(path)
     onnx.checker.check_model(proto)
     if metadata is not None:
@@ -468,6 +469,7 @@ def export_model(config: str, checkpoint: str, out_dir: str,
                         ['O'] + [int(s) for s in example[n].shape[1:]],
                         dtype=str(example[n].dtype).replace('torch.', ''))
                 for n in wrapper.input_names()},
+        input_names=wrapper.input_names(),
         outputs=wrapper.output_names(), task_topk=wrapper.task_topk,
         task_maps=[list(m) for m in wrapper.task_maps],
         outside_graph=OUTSIDE_GRAPH)
