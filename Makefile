@@ -14,7 +14,7 @@ $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PIP) install --quiet --upgrade pip==24.3.1
 	# torch first: the CPU build from local disk (plain `torch` would pull CUDA).
 	$(PIP) install --quiet torch==$(TORCH_VERSION)
-	$(PIP) install --quiet -e ".[test]"
+	$(PIP) install --quiet -e ".[test,deploy]"
 	touch $@
 
 install: $(VENV)/.installed
