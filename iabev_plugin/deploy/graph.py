@@ -32,6 +32,9 @@ eager                       export graph
                             3x3 neighbours through a pixel map and zero the
                             inactive ones (``where``), which is the
                             submanifold rule exactly
+SBL matcher norms           eval ``BatchNorm1d`` as its affine map (the
+                            functional batch norm over a data-dependent
+                            number of sites makes ``torch.export`` guard)
 ``homography`` inverses     :func:`~iabev_plugin.deploy.geometry.inverse_4x4`
 ``bilinear_sample``         the same four corners in one gather, without
                             the custom autograd function
@@ -41,6 +44,10 @@ eager                       export graph
                             and ``inv(bda)`` run after the graph
                             (:func:`.inputs.postprocess`)
 ==========================  ==================================================
+
+The F frames go through every per-image stage as one batch of F * B
+samples (eager runs them one after the other; per image the numbers are the
+same).
 
 Inputs (``B`` dynamic, ``F = num_frames``, ``N`` cameras, ``H x W`` the
 augmented image, ``h x w`` the depth grid ``H / s x W / s``; frame 0 = T,
@@ -574,8 +581,6 @@ class ExportableDetector(nn.Module):
         the filter becomes the ``det_valid`` mask (module docstring).  When
         every task keeps the same K (the usual case), the tasks are decoded
         together: one gather of all regression maps, the same formulas."""
-        head = self.model.bbox_head
-        coder = head.bbox_coder
         scores, flats = [], []
         for t, pred in enumerate(preds):
             heatmap = pred['heatmap'].float().sigmoid()
