@@ -208,6 +208,9 @@ class OrtModel:
             str(path), options, providers=['CPUExecutionProvider'])
         self.input_names = [i.name for i in self.session.get_inputs()]
         self.output_names = [o.name for o in self.session.get_outputs()]
+        meta = self.session.get_modelmeta().custom_metadata_map
+        # the export's spec (inputs, outputs, task_topk, ...), {} if absent
+        self.spec = json.loads(meta[SPEC_KEY]) if SPEC_KEY in meta else {}
 
     def __call__(self, inputs: Dict[str, Any]) -> Dict[str, np.ndarray]:
         missing = [n for n in self.input_names if n not in inputs]

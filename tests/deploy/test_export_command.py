@@ -85,6 +85,7 @@ def test_onnx_model_on_other_batch_sizes(exports, tiny_models, val_sets,
     samples = [val_sets['iabev'][i] for i in (3, 2, 0)[:batch]]
     inputs, out, ref, wrapper = _eager_and_ort(model, ort_model, samples)
     assert out['task0_heatmap'].shape[0] == batch
+    assert ort_model.spec['task_topk'] == wrapper.task_topk
     captured = []
     hook = model.bbox_head.register_forward_hook(
         lambda mod, args, o: captured.append(o))
