@@ -87,9 +87,12 @@ def _stereo_threshold_at_median(model, samples):
                                    .median())
 
 
+@pytest.mark.parametrize('score', ['conv', 'correlation'])
 def test_iabev_graph_equals_eager_with_both_stereo_rounds(tiny_cfgs,
-                                                          val_sets):
-    model = build_tiny_model(tiny_cfgs['iabev'])
+                                                          val_sets, score):
+    cfg = copy.deepcopy(tiny_cfgs['iabev'])
+    cfg.model.stereo.score = score
+    model = build_tiny_model(cfg)
     samples = [val_sets['iabev'][i] for i in (1, 2)]
     _stereo_threshold_at_median(model, samples)
     wrapper = ExportableDetector(model).eval()
