@@ -28,6 +28,7 @@ COMMANDS = (
     'demo',
     'ablate',
     'diagnose_stereo',
+    'export',
 )
 
 # What bad input raises: the message is meant for the user.  OSError covers
