@@ -305,14 +305,24 @@ class ExportableDetector(nn.Module):
                              f'DepthNet, got {type(inner).__name__}')
         if not isinstance(inner.depth_conv[4], nn.Identity):
             raise ValueError('export: DepthNet(use_dcn=True) is not '
-                             'supported (torchvision deform_conv2d has no '
-                             'standard ONNX op)')
+                             'exported yet (the deformable conv of '
+                             'ops/deform_conv.py has no parity test in ONNX)')
         if self.with_stereo:
             sbl = m.stereo
             if not isinstance(sbl, SelfBoostingStereo):
                 raise ValueError(f'export: IABEV.stereo must be a '
                                  f'SelfBoostingStereo, got '
                                  f'{type(sbl).__name__}')
+            # readings the graph implements (docs/readings.md); refuse the
+            # others rather than export a silently different graph
+            if getattr(m, 'stereo_fusion', 'product') != 'product':
+                raise ValueError(f"export: IABEV(stereo_fusion="
+                                 f"{m.stereo_fusion!r}) is not exported; the "
+                                 "graph implements 'product'")
+            if getattr(sbl, 'sigma_unit', 'metre') != 'metre':
+                raise ValueError(f"export: SelfBoostingStereo(sigma_unit="
+                                 f"{sbl.sigma_unit!r}) is not exported; the "
+                                 "graph implements 'metre'")
             if sbl.score == 'conv':
                 if sbl.backend == 'dense':
                     raise ValueError(
