@@ -38,7 +38,7 @@ CONFIGS = {
     'IA-BEV': 'configs/iabev/iabev_r18_2key_synthetic_cpu.py',
 }
 VARIANTS = (('float32', False), ('float32', True),
-            ('bfloat16', False), ('bfloat16', True))
+            ('bfloat16', False), ('bfloat16', True), ('auto', True))
 
 
 def cpu_flags() -> list:
@@ -74,7 +74,9 @@ def build(config: str, data_root: str):
             raise ValueError(f'{config}: the benchmark expects AdamW')
         with DefaultScope.overwrite_default_scope('iabev'):
             return OPTIM_WRAPPERS.build(dict(
-                type='AutocastOptimWrapper', enabled=dtype == 'bfloat16',
+                # 'auto': what the demo configs use (bfloat16 only where
+                # the CPU runs it natively); the others are forced
+                type='AutocastOptimWrapper', dtype=dtype,
                 clip_grad=cfg.optim_wrapper.get('clip_grad'),
                 optimizer=torch.optim.AdamW(net.parameters(), **opt_cfg)))
     return model, batch, make_wrapper
@@ -94,7 +96,8 @@ def time_variant(model, batch, make_wrapper, dtype, channels_last, steps):
         losses.append(float(log['loss']))
         if i >= 2:
             times.append(dt)
-    return dict(dtype=dtype, channels_last=channels_last,
+    chosen = wrapper.precision.dtype if wrapper.precision else dtype
+    return dict(dtype=dtype, chosen=chosen, channels_last=channels_last,
                 step_s=statistics.median(times), min_s=min(times),
                 losses=losses)
 
@@ -121,23 +124,28 @@ def main() -> int:
             r = time_variant(model, batch, make_wrapper, dtype, cl, args.steps)
             r['model'] = name
             rows.append(r)
-            print(f'  {name:9s} {dtype:9s} {"NHWC" if cl else "NCHW"}  '
+            print(f'  {name:9s} {dtype:9s} ({r["chosen"]}) '
+                  f'{"NHWC" if cl else "NCHW"}  '
                   f'{r["step_s"] * 1e3:7.0f} ms/step', flush=True)
     print(f'\nOne training step, {args.threads} threads, median of '
           f'{args.steps} (after 2 warm-up steps); CPU flags: '
           f'{", ".join(cpu_flags()) or "unknown"}\n')
-    print('| model | dtype | layout | ms / step | vs float32 NCHW |')
+    print(f"torch CPU capability: {torch.backends.cpu.get_cpu_capability()}, "
+          f"ONEDNN_MAX_CPU_ISA={os.environ.get('ONEDNN_MAX_CPU_ISA', '')}\n")
+    print('| model | dtype (chosen) | layout | ms / step | vs float32 NCHW |')
     print('|---|---|---|---|---|')
     for r in rows:
         base = next(b for b in rows if b['model'] == r['model']
                     and b['dtype'] == 'float32' and not b['channels_last'])
         r['speedup'] = base['step_s'] / r['step_s']
-        print(f"| {r['model']} | {r['dtype']} | "
+        print(f"| {r['model']} | {r['dtype']} ({r['chosen']}) | "
               f"{'NHWC' if r['channels_last'] else 'NCHW'} | "
               f"{r['step_s'] * 1e3:.0f} | {r['speedup']:.2f}x |")
     record = dict(benchmark='train_step_speed', threads=args.threads,
                   steps=args.steps, torch=torch.__version__,
                   python=platform.python_version(), cpu_flags=cpu_flags(),
+                  cpu_capability=torch.backends.cpu.get_cpu_capability(),
+                  onednn_max_cpu_isa=os.environ.get('ONEDNN_MAX_CPU_ISA', ''),
                   machine=platform.machine(), rows=rows)
     with atomic_write(args.output) as f:
         json.dump(record, f, indent=2)
