@@ -397,6 +397,87 @@ def _subm_forward(features: Tensor, weight: Tensor,
     return out
 
 
+def _column_layout(rb: 'ColumnRulebook', weight: Tensor):
+    """Weight per 2D offset for the column path: (K2, C_in, KZ * C_out),
+    ``w2[k2][:, kz * C_out + o] = weight[o, :, kz, ky, kx]``, and the z
+    shifts ``dz`` of the kz slices."""
+    c_out, c_in, kz = weight.shape[:3]
+    w2 = weight.permute(3, 4, 1, 2, 0).reshape(-1, c_in, kz * c_out)
+    dzs = [(i - kz // 2) * rb.dilation[0] for i in range(kz)]
+    return w2, dzs
+
+
+def _column_forward(features: Tensor, weight: Tensor,
+                    rb: 'ColumnRulebook') -> Tensor:
+    """Submanifold conv of column sites, one gather-GEMM-scatter per 2D
+    offset (9 for a 3x3x3 kernel instead of 26 per-site offsets).
+
+    Column rows ``(Z * C)`` are gathered whole; the GEMM computes all kz
+    slices of the kernel at once into ``A`` (P, Z, KZ, C_out), and the z
+    shifts are applied once at the end::
+
+        out[p, z] = sum_kz A[p, z + dz_kz, kz]   (0 <= z + dz_kz < Z)
+
+    features (N, C_in), ``N = P * Z`` (site ``p * Z + z``) -> (N, C_out).
+    """
+    p, z, c_in = rb.num_columns, rb.depth, features.shape[1]
+    c_out, kz = weight.shape[0], weight.shape[2]
+    w2, dzs = _column_layout(rb, weight)
+    acc = features.new_zeros((p, z * kz * c_out))
+    for k2 in range(len(w2)):
+        s, e = rb.ptr[k2], rb.ptr[k2 + 1]
+        if s == e:
+            continue
+        col_in, col_out = rb.in_index[s:e], rb.out_index[s:e]
+        x = features.view(p, z * c_in).index_select(0, col_in)
+        acc.index_add_(0, col_out,
+                       (x.view(-1, c_in) @ w2[k2]).view(e - s, -1))
+    acc = acc.view(p, z, kz, c_out)
+    out = features.new_zeros((p, z, c_out))
+    for i, dz in enumerate(dzs):
+        if abs(dz) < z:
+            out[:, max(0, -dz):z - max(0, dz)] += \
+                acc[:, max(0, dz):z - max(0, -dz), i]
+    return out.view(p * z, c_out)
+
+
+def _column_backward(features: Tensor, weight: Tensor, rb: 'ColumnRulebook',
+                     grad_out: Tensor, need_x: bool, need_w: bool):
+    """Gradients of :func:`_column_forward`: the z shifts of ``grad_out``
+    give ``grad_A`` (P, Z, KZ, C_out), then per 2D offset
+    ``grad_w2[k2] = x_k2^T @ grad_A[out]`` and
+    ``grad_x[in] += grad_A[out] @ w2[k2]^T``."""
+    p, z, c_in = rb.num_columns, rb.depth, features.shape[1]
+    c_out, kz = weight.shape[0], weight.shape[2]
+    w2, dzs = _column_layout(rb, weight)
+    g_out = grad_out.view(p, z, c_out)
+    g_acc = grad_out.new_zeros((p, z, kz, c_out))
+    for i, dz in enumerate(dzs):
+        if abs(dz) < z:
+            g_acc[:, max(0, dz):z - max(0, -dz), i] = \
+                g_out[:, max(0, -dz):z - max(0, dz)]
+    g_acc = g_acc.view(p, z * kz * c_out)
+    grad_x = torch.zeros_like(features) if need_x else None
+    grad_w2 = torch.zeros_like(w2) if need_w else None
+    for k2 in range(len(w2)):
+        s, e = rb.ptr[k2], rb.ptr[k2 + 1]
+        if s == e:
+            continue
+        col_in, col_out = rb.in_index[s:e], rb.out_index[s:e]
+        g = g_acc.index_select(0, col_out).view(-1, kz * c_out)
+        if need_w:
+            x = features.view(p, z * c_in).index_select(0, col_in)
+            grad_w2[k2] = x.view(-1, c_in).t() @ g
+        if need_x:
+            grad_x.view(p, z * c_in).index_add_(
+                0, col_in, (g @ w2[k2].t()).view(e - s, z * c_in))
+    if need_w:
+        ky, kx = weight.shape[3:]
+        grad_w2 = grad_w2.view(ky, kx, c_in, kz, c_out).permute(
+            4, 2, 3, 0, 1).contiguous()
+    return grad_x, grad_w2
+
+
 class _SubMConvFunction(torch.autograd.Function):
     """out = sum_k scatter(gather(features, in_k) @ W_k, out_k); the backward
     recomputes the gathers instead of saving K gathered copies."""
@@ -406,7 +487,10 @@ class _SubMConvFunction(torch.autograd.Function):
                 rulebook: Rulebook) -> Tensor:
         # the GEMMs run in the inputs' dtype even inside torch.autocast
         with torch.autocast(features.device.type, enabled=False):
-            out = _subm_forward(features, weight, rulebook)
+            if isinstance(rulebook, ColumnRulebook):
+                out = _column_forward(features, weight, rulebook)
+            else:
+                out = _subm_forward(features, weight, rulebook)
         ctx.save_for_backward(features, weight)
         ctx.rulebook = rulebook
         return out
@@ -422,6 +506,10 @@ class _SubMConvFunction(torch.autograd.Function):
         features, weight = ctx.saved_tensors
         rulebook: Rulebook = ctx.rulebook
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        if isinstance(rulebook, ColumnRulebook):
+            return _column_backward(features, weight, rulebook,
+                                    grad_out.contiguous(), need_x,
+                                    need_w) + (None,)
         w = weight.flatten(2).permute(2, 1, 0)
         grad_out = grad_out.contiguous()
         grad_x = torch.zeros_like(features) if need_x else None

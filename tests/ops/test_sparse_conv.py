@@ -182,3 +182,44 @@ def test_spconv_backend_gradients_match_torch_on_cuda():
     gb = torch.autograd.grad((b * w.cuda()).sum(), (fb, theirs.weight))
     for x, y in zip(ga, gb):
         torch.testing.assert_close(y.cpu(), x, rtol=0, atol=1e-3)
+
+
+@pytest.mark.parametrize('kernel, dilation', [
+    ((3, 3, 3), (1, 1, 1)), ((3, 1, 5), (1, 1, 1)), ((3, 3, 3), (2, 1, 2)),
+    ((1, 3, 3), (1, 1, 1)), ((5, 3, 3), (3, 2, 1)), ((3, 3, 3), (6, 1, 1))])
+def test_column_path_equals_offset_loop(kernel, dilation):
+    """Column sites take the per-2D-offset path (gather whole columns, all kz
+    slices in one GEMM, z shifts at the end); it gives the generic
+    per-offset gather-GEMM-scatter loop's outputs and gradients (the loop
+    differentiated by autograd), including dilations >= Z."""
+    from iabev_plugin.ops import sparse_conv
+    sites = _column_sites(seed=7)
+    g = torch.Generator().manual_seed(1)
+    feats = torch.randn(sites.num_sites, 3, generator=g, requires_grad=True)
+    weight = torch.randn(5, 3, *kernel, generator=g, requires_grad=True)
+    rb = sites.rulebook(kernel, dilation)
+    assert isinstance(rb, ColumnRulebook)
+    out = submanifold_conv3d(feats, sites, weight, dilation=dilation)
+    ref = sparse_conv._subm_forward(feats, weight, rb)
+    torch.testing.assert_close(out, ref, rtol=0, atol=1e-5)
+    w = torch.randn(out.shape, generator=g)
+    grads = torch.autograd.grad((out * w).sum(), (feats, weight))
+    grads_ref = torch.autograd.grad((ref * w).sum(), (feats, weight))
+    for a, b in zip(grads, grads_ref):
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-4)
+    # only the weight (or only the features) asked for
+    gw, = torch.autograd.grad((submanifold_conv3d(
+        feats.detach(), sites, weight, dilation=dilation) * w).sum(), weight)
+    torch.testing.assert_close(gw, grads_ref[1], rtol=0, atol=1e-4)
+
+
+def test_column_path_gradcheck_float64():
+    sites = _column_sites(seed=5)
+    g = torch.Generator().manual_seed(0)
+    feats = torch.randn(sites.num_sites, 2, dtype=torch.float64, generator=g,
+                        requires_grad=True)
+    weight = torch.randn(3, 2, 3, 3, 3, dtype=torch.float64, generator=g,
+                         requires_grad=True)
+    assert torch.autograd.gradcheck(
+        lambda f, w: submanifold_conv3d(f, sites, w, dilation=(2, 1, 1)),
+        (feats, weight))
