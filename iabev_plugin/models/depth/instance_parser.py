@@ -70,6 +70,23 @@ def _device_of(data_samples: Sequence) -> torch.device:
     return torch.device('cpu')
 
 
+def _cell_counts(masks: torch.Tensor, s: int) -> torch.Tensor:
+    """Mask pixels per ``s x s`` cell, no float copy: (K, H, W) bool ->
+    (K, h * w) int32, ``h, w = H / s, W / s``.
+
+    Two contiguous reductions (the ``s`` rows of a cell row, then the ``s``
+    columns of each cell) instead of one reduction over two strided dims
+    (~4x faster on CPU)."""
+    k, img_h, img_w = masks.shape
+    h, w = img_h // s, img_w // s
+    if masks.dtype not in (torch.bool, torch.uint8):
+        return masks.view(k, h, s, w, s).sum(
+            dim=(2, 4), dtype=torch.int32).view(k, h * w)
+    rows = masks.view(torch.uint8).view(k * h, s, img_w).sum(
+        1, dtype=torch.uint8 if s < 256 else torch.int32)
+    return rows.view(k * h * w, s).sum(-1, dtype=torch.int32).view(k, h * w)
+
+
 @MODELS.register_module()
 class InstanceParser(BaseModule):
     """2D instances of one frame -> :class:`ObjectPixels` at ``stride``.
@@ -239,9 +256,7 @@ class InstanceParser(BaseModule):
         if not num_obj:
             return ObjectPixels.empty(num_images, (h, w), s, device)
 
-        # coverage of every cell by every mask: one reshape-sum, no float copy
-        count = obj.pop('masks').view(num_obj, h, s, w, s).sum(
-            dim=(2, 4), dtype=torch.int32).view(num_obj, h * w)
+        count = _cell_counts(obj.pop('masks'), s)
         cand = count >= self.mask_threshold * s * s
         if self.keep_best_cell:
             best = count.argmax(dim=1, keepdim=True)

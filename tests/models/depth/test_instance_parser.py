@@ -387,3 +387,21 @@ def test_pipeline_objects_carry_their_own_box_points(synthetic_batch, stride):
     # the T-1 frame parses too (its gt_index comes via instance tokens)
     prev = InstanceParser(stride=stride)(samples, 1, num_cams, hw).validate()
     assert prev.num_objects >= 10 and prev.num_images == obj.num_images
+
+
+@pytest.mark.parametrize('stride', [1, 4, 16])
+def test_cell_counts_equal_the_strided_sum(stride):
+    """The two-step contiguous cell count equals the one-step reduction over
+    the two strided dims (the old implementation), for bool and uint8."""
+    from iabev_plugin.models.depth.instance_parser import _cell_counts
+    g = torch.Generator().manual_seed(stride)
+    masks = torch.rand(5, 4 * stride * 2, 6 * stride, generator=g) < 0.4
+    k, img_h, img_w = masks.shape
+    h, w = img_h // stride, img_w // stride
+    ref = masks.view(k, h, stride, w, stride).sum(
+        dim=(2, 4), dtype=torch.int32).view(k, h * w)
+    for m in (masks, masks.to(torch.uint8), masks.float()):
+        out = _cell_counts(m, stride)
+        assert out.dtype == torch.int32 and torch.equal(out, ref)
+    full = torch.ones(2, 16 * 2, 16 * 3, dtype=torch.bool)   # full cells
+    assert (_cell_counts(full, 16) == 256).all()
