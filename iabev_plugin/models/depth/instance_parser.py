@@ -12,7 +12,7 @@ Rules, in order:
    sides ``>= min_size`` augmented pixels are kept; per image at most
    ``max_objects``, the highest scores first.  Objects are ordered by image,
    then by decreasing score (ties: input order).
-2. Every mask is reduced to the grid with one reshape-sum over the batch:
+2. Every mask is reduced to the grid by reshape-sums:
    cell coverage = fraction of the cell's ``s x s`` pixels inside the mask.
    A cell with coverage ``>= mask_threshold`` is a candidate of the object.
    With ``keep_best_cell`` an object with no such cell but a non-empty mask
@@ -153,7 +153,8 @@ class InstanceParser(BaseModule):
     def _gather(self, data_samples: Sequence, frame: int, num_cams: int,
                 img_hw: Tuple[int, int], device: torch.device
                 ) -> Optional[Dict[str, torch.Tensor]]:
-        """Kept instances of ``frame`` of the whole batch, concatenated."""
+        """Kept instances of ``frame`` of the whole batch, concatenated
+        (their masks as (K, h * w) cell counts, ``count``)."""
         parts = []
         for b, sample in enumerate(data_samples):
             if not hasattr(sample, 'instances_2d'):
@@ -180,8 +181,12 @@ class InstanceParser(BaseModule):
             img = inst.img_index.to(device)[idx]
             gt = inst.gt_index.to(device)[idx] if 'gt_index' in inst else \
                 torch.full_like(img, -1)
+            # cell coverage right away: the objects are reordered and
+            # filtered below, and (K, h * w) counts are cheaper to move than
+            # (K, H, W) masks
             parts.append(dict(
-                masks=masks.to(device)[idx], box=boxes[idx],
+                count=_cell_counts(masks.to(device).index_select(0, idx),
+                                   self.stride), box=boxes[idx],
                 label=inst.labels.to(device)[idx].long(),
                 score=inst.scores.to(device, torch.float32)[idx],
                 image=b * num_cams + img.long(), camera=img.long(),
@@ -256,7 +261,7 @@ class InstanceParser(BaseModule):
         if not num_obj:
             return ObjectPixels.empty(num_images, (h, w), s, device)
 
-        count = _cell_counts(obj.pop('masks'), s)
+        count = obj.pop('count')
         cand = count >= self.mask_threshold * s * s
         if self.keep_best_cell:
             best = count.argmax(dim=1, keepdim=True)
