@@ -13,10 +13,14 @@ component:
 * everything else: ``other`` (optimiser step, clip, Python glue).
 
 Prints the per-component ms / step of both models and the top extra-cost
-components of IA-BEV (IA-BEV - BEVDepth), and writes a JSON record.
+components of IA-BEV (IA-BEV - BEVDepth), and writes a JSON record.  The
+profiler inflates many small ops; ``--time N`` adds the unprofiled ratio:
+N steps of each model, interleaved (BEVDepth, IA-BEV, BEVDepth, ...) so that
+a competing load hits both alike, median step times and the median of the
+per-pair ratios.
 
     OMP_NUM_THREADS=1 .venv/bin/python benchmarks/profile_train_step.py
-        --data-root data/synthetic_demo --threads 1 [--steps 4]
+        --data-root data/synthetic_demo --threads 1 [--steps 4] [--time 10]
         [--output benchmarks/results/profile_train_step.json]
 """
 from __future__ import annotations
@@ -28,7 +32,9 @@ import functools
 import json
 import os
 import platform
+import statistics
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -141,6 +147,30 @@ def profile_model(name, config, data_root, steps, warmup):
                             for k, v in ops.most_common(40)})
 
 
+def time_interleaved(data_root, steps, warmup) -> dict:
+    """Unprofiled train_step times of both models, interleaved."""
+    runs = {}
+    for name, config in CONFIGS.items():
+        model, batch, make_wrapper = build(config, data_root)
+        model.train()
+        runs[name] = (model, batch, make_wrapper(model, 'auto'))
+    times = {name: [] for name in runs}
+    for i in range(warmup + steps):
+        for name, (model, batch, wrapper) in runs.items():
+            data = copy.deepcopy(batch)
+            t0 = time.perf_counter()
+            model.train_step(data, wrapper)
+            if i >= warmup:
+                times[name].append(time.perf_counter() - t0)
+    pair = [i / b for b, i in zip(times['BEVDepth'], times['IA-BEV'])]
+    return dict(steps=steps, times_s=times,
+                median_ms={k: statistics.median(v) * 1e3
+                           for k, v in times.items()},
+                ratio_of_medians=statistics.median(times['IA-BEV'])
+                / statistics.median(times['BEVDepth']),
+                median_pair_ratio=statistics.median(pair))
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     p.add_argument('--data-root', default='data/synthetic_demo')
@@ -148,6 +178,8 @@ def main() -> int:
     p.add_argument('--steps', type=int, default=4)
     p.add_argument('--warmup', type=int, default=2)
     p.add_argument('--top', type=int, default=15)
+    p.add_argument('--time', type=int, default=0, metavar='N',
+                   help='also time N unprofiled interleaved steps per model')
     p.add_argument('--output', default=str(
         REPO / 'benchmarks/results/profile_train_step.json'))
     args = p.parse_args()
@@ -178,12 +210,22 @@ def main() -> int:
     print('\nTop self-time ops of IA-BEV (ms / step):')
     for k, v in list(ia['top_ops_ms'].items())[:args.top]:
         print(f'  {v:7.1f}  {k} (BEVDepth {base["top_ops_ms"].get(k, 0):.1f})')
+    timing = None
+    if args.time:
+        timing = time_interleaved(args.data_root, args.time, args.warmup)
+        m = timing['median_ms']
+        print(f'\nUnprofiled, interleaved, median of {args.time}: BEVDepth '
+              f'{m["BEVDepth"]:.0f} ms, IA-BEV {m["IA-BEV"]:.0f} ms / step; '
+              f'ratio of medians {timing["ratio_of_medians"]:.2f}x, median '
+              f'per-pair ratio {timing["median_pair_ratio"]:.2f}x')
     record = dict(benchmark='profile_train_step', threads=args.threads,
                   steps=args.steps, warmup=args.warmup,
                   torch=torch.__version__,
                   python=platform.python_version(),
                   cpu_capability=torch.backends.cpu.get_cpu_capability(),
-                  ratio=ia['step_ms'] / base['step_ms'], results=res)
+                  load_average=os.getloadavg(),
+                  ratio=ia['step_ms'] / base['step_ms'], results=res,
+                  timing=timing)
     with atomic_write(args.output) as f:
         json.dump(record, f, indent=1)
     print(f'\nwrote {args.output}')
