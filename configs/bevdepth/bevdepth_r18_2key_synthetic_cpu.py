@@ -29,9 +29,14 @@ test_pipeline = [dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D' else t
                  if t.type != 'iabev.LoadInstances2D']
 # Data in the main process: on 2 cores a loader worker competes with the
 # training threads (0.41 vs 0.47 s per iteration measured; the cached
-# instances make the pipeline cheap).
+# instances make the pipeline cheap).  InfiniteSampler: with DefaultSampler
+# an iteration-based loop restarts the dataloader at every epoch end and
+# mmengine (0.10.x, `_InfiniteDataloaderIterator`) sleeps 2 s there, which
+# on a small world is most of the data time (3 iterations per epoch: ~0.77 s
+# per iteration).
 train_dataloader = dict(
     batch_size=2, num_workers=0, persistent_workers=False,
+    sampler=dict(_delete_=True, type='InfiniteSampler', shuffle=True),
     dataset=dict(data_root=data_root, pipeline=train_pipeline))
 val_dataloader = dict(
     batch_size=2, num_workers=1, persistent_workers=True,
