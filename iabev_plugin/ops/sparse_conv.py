@@ -426,6 +426,9 @@ def _column_forward(features: Tensor, weight: Tensor,
     acc = features.new_zeros((p, z * kz * c_out))
     for k2 in range(len(w2)):
         s, e = rb.ptr[k2], rb.ptr[k2 + 1]
+        if k2 == len(w2) // 2:                  # (0, 0): every column itself
+            acc.view(p * z, kz * c_out).addmm_(features, w2[k2])
+            continue
         if s == e:
             continue
         col_in, col_out = rb.in_index[s:e], rb.out_index[s:e]
@@ -461,6 +464,13 @@ def _column_backward(features: Tensor, weight: Tensor, rb: 'ColumnRulebook',
     grad_w2 = torch.zeros_like(w2) if need_w else None
     for k2 in range(len(w2)):
         s, e = rb.ptr[k2], rb.ptr[k2 + 1]
+        if k2 == len(w2) // 2:                  # (0, 0): every column itself
+            g = g_acc.view(p * z, kz * c_out)
+            if need_w:
+                grad_w2[k2] = features.t() @ g
+            if need_x:
+                grad_x.addmm_(g, w2[k2].t())
+            continue
         if s == e:
             continue
         col_in, col_out = rb.in_index[s:e], rb.out_index[s:e]
