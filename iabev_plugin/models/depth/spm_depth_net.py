@@ -281,10 +281,18 @@ class StructuralPriorsDepthNet(BaseModule):
         nbr_img, nbr_pos, nbr_valid = self._neighbours(
             img, pos, object_id, objects.dense_object_map().view(-1), (h, w))
 
+        # (B*N*H*W, C) channels-last rows: a patch is an index_select of
+        # whole (C,) rows (much cheaper than a 3-index gather, same values)
+        rows = feat.permute(0, 2, 3, 1).reshape(-1, feat.shape[1])
+        nbr_flat = nbr_img * (h * w) + nbr_pos                   # (P, k*k)
+
         def patches(sel: Optional[torch.Tensor]) -> torch.Tensor:
-            i, p, v = ((nbr_img, nbr_pos, nbr_valid) if sel is None else
-                       (nbr_img[sel], nbr_pos[sel], nbr_valid[sel]))
-            return feat.flatten(2)[i, :, p] * v[..., None].to(feat.dtype)
+            """(M, k*k, C) neighbourhoods of the selected pixels."""
+            f, v = ((nbr_flat, nbr_valid) if sel is None else
+                    (nbr_flat[sel], nbr_valid[sel]))
+            taps = rows.index_select(0, f.reshape(-1)).view(
+                *f.shape, rows.shape[1])
+            return taps * v[..., None].to(feat.dtype)
 
         if self.decoder_mode == 'parallel':
             all_patches = patches(None)

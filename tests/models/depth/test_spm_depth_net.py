@@ -368,3 +368,28 @@ def test_box_embedding_fits_box_dependent_depth_better_than_shared():
     assert spm < 0.5 * shared, (spm, shared)
     # the gain is the box input's: without it the decoders see what shared sees
     assert no_box > 0.9 * shared, (no_box, shared)
+
+
+@pytest.mark.parametrize('mode', ['category', 'parallel'])
+def test_gradients_match_dense_reference(mode):
+    """The patch gather (index_select of channels-last rows) back-propagates
+    the dense reference's gradients into the input and every parameter."""
+    net = _spm(mode)
+    net.eval()                                  # no dropout / BN batch stats
+    x, m = _inputs()
+    x.requires_grad_(True)
+    decs = list(net.decoders) if mode == 'parallel' else None
+    w = torch.randn(B * N, D, H, W, generator=torch.Generator().manual_seed(5))
+    params = [p for p in net.parameters() if p.requires_grad]
+    out = net(x, m, _objects())['depth_logits']
+    grads = torch.autograd.grad((out * w).sum(), [x] + params,
+                                allow_unused=True)
+    ref = _reference(net, x, m, decoders=decs)
+    grads_ref = torch.autograd.grad((ref * w).sum(), [x] + params,
+                                    allow_unused=True)
+    torch.testing.assert_close(out, ref, rtol=1e-5, atol=1e-5)
+    for a, b in zip(grads, grads_ref):
+        if a is None or b is None:
+            assert (a is None or not a.any()) and (b is None or not b.any())
+            continue
+        torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
