@@ -219,29 +219,27 @@ class ColumnRulebook(Rulebook):
     def build_columns(cls, columns: Tensor, depth: int,
                       spatial_hw: Tuple[int, int], kernel_size: Triple,
                       dilation: Triple) -> 'ColumnRulebook':
-        """Pairs from the (P, 3) ``(b, y, x)`` columns (2D hashing)."""
+        """Pairs from the (P, 3) ``(b, y, x)`` columns (2D hashing), all
+        ``K2 = KY * KX`` offsets in one lookup: pairs of offset ``k`` in
+        increasing output column order."""
         p = columns.shape[0]
         device = columns.device
+        h, w = spatial_hw
         dims = torch.tensor(spatial_hw, device=device)
-        flat = torch.cat([columns[:, :1], torch.zeros_like(columns[:, :1]),
-                          columns[:, 1:]], 1)
-        shape3 = (1,) + tuple(spatial_hw)
-        keys = _linear_key(flat, shape3)
+        keys = (columns[:, 0] * h + columns[:, 1]) * w + columns[:, 2]
         sorted_keys, order = torch.sort(keys)
-        col = torch.arange(p, device=device)
         offsets = _kernel_offsets((1,) + kernel_size[1:], (1,) + dilation[1:],
-                                  device)[:, 1:]
-        ins, outs, ptr = [], [], [0]
-        for off in offsets:
-            nb = columns[:, 1:] + off
-            valid = ((nb >= 0) & (nb < dims)).all(1)
-            query = _linear_key(torch.cat([flat[:, :2], nb], 1), shape3)
-            found, src = _lookup(sorted_keys, order, query, valid)
-            ins.append(src[found])
-            outs.append(col[found])
-            ptr.append(ptr[-1] + len(ins[-1]))
-        return cls(p, depth, kernel_size, dilation, torch.cat(ins),
-                   torch.cat(outs), ptr)
+                                  device)[:, 1:]                 # (K2, 2)
+        nb = columns[None, :, 1:] + offsets[:, None]             # (K2, P, 2)
+        valid = ((nb >= 0) & (nb < dims)).all(-1)                # (K2, P)
+        query = (columns[None, :, 0] * h + nb[..., 0]) * w + nb[..., 1]
+        found, src = _lookup(sorted_keys, order, query.reshape(-1),
+                             valid.reshape(-1))
+        k, col_out = found.view(len(offsets), p).nonzero(as_tuple=True)
+        col_in = src.view(len(offsets), p)[k, col_out]
+        counts = torch.bincount(k, minlength=len(offsets))
+        ptr = [0] + torch.cumsum(counts, 0).tolist()
+        return cls(p, depth, kernel_size, dilation, col_in, col_out, ptr)
 
 
 def _linear_key(coords: Tensor, spatial_shape: Sequence[int]) -> Tensor:

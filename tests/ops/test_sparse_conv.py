@@ -223,3 +223,27 @@ def test_column_path_gradcheck_float64():
     assert torch.autograd.gradcheck(
         lambda f, w: submanifold_conv3d(f, sites, w, dilation=(2, 1, 1)),
         (feats, weight))
+
+
+@pytest.mark.parametrize('kernel, dilation', [
+    ((3, 3, 3), (1, 1, 1)), ((3, 1, 5), (1, 1, 1)), ((3, 3, 3), (2, 1, 2))])
+def test_column_rulebook_lists_every_2d_neighbour_in_order(kernel, dilation):
+    """Brute force: for every 2D offset, the (in, out) column pairs are
+    exactly the active in-grid neighbours, in increasing output order."""
+    sites = _column_sites(seed=3)
+    rb = sites.rulebook(kernel, dilation)
+    cols = sites._columns.tolist()
+    where = {tuple(c): i for i, c in enumerate(cols)}
+    ky, kx = kernel[1:]
+    k2 = 0
+    for dy in range(ky):
+        for dx in range(kx):
+            oy, ox = (dy - ky // 2) * dilation[1], (dx - kx // 2) * dilation[2]
+            expect = [(where[(b, y + oy, x + ox)], i)
+                      for i, (b, y, x) in enumerate(cols)
+                      if (b, y + oy, x + ox) in where]
+            s, e = rb.ptr[k2], rb.ptr[k2 + 1]
+            got = list(zip(rb.in_index[s:e].tolist(),
+                           rb.out_index[s:e].tolist()))
+            assert got == expect, (dy, dx)
+            k2 += 1
