@@ -130,22 +130,21 @@ def _corners(cells: Tensor, image_index: Tensor, hw: Tuple[int, int]):
 
 
 class _BilinearSample(torch.autograd.Function):
-    """Forward: sum of four weighted corner gathers of rows of the
-    channels-last map (``index_select`` of (C,) rows: much cheaper than a
-    3-index gather); backward: one ``index_add_`` per corner into a single
-    channels-last gradient buffer.  Saves only the (P, L, 2) coordinates (the
-    corners are recomputed)."""
+    """Forward: sum of four weighted corner gathers; backward: one
+    index_put-accumulate per corner into a single gradient buffer.  Saves
+    only the (P, L, 2) coordinates (the corners are recomputed)."""
 
     @staticmethod
     def forward(ctx, features: Tensor, image_index: Tensor,
                 cells: Tensor) -> Tensor:
         num_img, c, h, w = features.shape
         p, num_l, _ = cells.shape
-        rows = features.permute(0, 2, 3, 1).reshape(num_img * h * w, c)
+        flat = features.reshape(num_img, c, h * w)
+        chan = torch.arange(c, device=features.device).view(1, c)
         out = None
         for img, cell, weight in _corners(cells, image_index, (h, w)):
-            term = rows.index_select(0, (img * (h * w) + cell).view(-1))
-            term.mul_(weight.to(features.dtype))                 # (Q, C)
+            term = flat[img, chan, cell]                         # (Q, C)
+            term.mul_(weight.to(features.dtype))
             out = term if out is None else out.add_(term)
         ctx.save_for_backward(image_index, cells)
         ctx.shape = features.shape
@@ -156,13 +155,13 @@ class _BilinearSample(torch.autograd.Function):
     def backward(ctx, grad_out: Tensor):
         image_index, cells = ctx.saved_tensors
         num_img, c, h, w = ctx.shape
-        grad = grad_out.new_zeros((num_img * h * w, c))
+        grad = grad_out.new_zeros((num_img, c, h * w))
         g = grad_out.reshape(-1, c)
+        chan = torch.arange(c, device=grad.device).view(1, c)
         for img, cell, weight in _corners(cells, image_index, (h, w)):
-            grad.index_add_(0, (img * (h * w) + cell).view(-1),
-                            g * weight.to(g.dtype))
-        return (grad.view(num_img, h, w, c).permute(0, 3, 1, 2).contiguous(),
-                None, None)
+            grad.index_put_((img, chan, cell), g * weight.to(g.dtype),
+                            accumulate=True)
+        return grad.view(num_img, c, h, w), None, None
 
 
 def bilinear_sample(features: Tensor, image_index: Tensor,
@@ -172,9 +171,8 @@ def bilinear_sample(features: Tensor, image_index: Tensor,
     Same numbers as ``F.grid_sample(features[i:i+1], grid, mode='bilinear',
     padding_mode='zeros', align_corners=False)`` with ``grid`` the normalised
     ``cells``, for points of different images at once.  The four corners are
-    gathered as (C,) rows of a channels-last copy of the map (transient, not
-    saved) and accumulated one at a time; autograd keeps only the
-    coordinates, and the
+    gathered straight from the (I, C, H, W) map (no channels-last copy) and
+    accumulated one at a time; autograd keeps only the coordinates, and the
     backward pass writes one feature-sized gradient.  Differentiable in
     ``features`` only (the coordinates are constants: depth hypotheses are).
 
