@@ -51,7 +51,7 @@ TINY_WORLD_ARGS = ['--scenes', '1', '--samples-per-scene', '1', '--cams', '1',
 REPORT = os.environ.get('IABEV_BAD_INPUT_REPORT')
 COMMAND_NAMES = ('make-synthetic', 'convert-instances', 'create-data', 'browse',
                  'train', 'test', 'evaluate', 'demo', 'ablate',
-                 'diagnose-stereo')
+                 'diagnose-stereo', 'export')
 _last_runner_end = [0.0]
 
 # Outcome classes, worst first (the table).
@@ -504,6 +504,13 @@ CASES = [
          lambda c: ['ablate', '--iters', '0', '--work-dir', c.sb / 'w',
                     '--data-dir', c.sb / 'd', '--out', c.sb / 'f.json'],
          ['--iters'], allow_new=['w']),
+    # ------------------------------------------------------------- export
+    Case('export-missing-checkpoint', 'missing input',
+         lambda c: ['export', BEVDEPTH_CFG, c.sb / 'nope.pth', '--out',
+                    c.sb / 'onnx'], ['{sb}/nope.pth']),
+    Case('export-out-inside-a-file', 'output path inside a file',
+         lambda c: ['export', BEVDEPTH_CFG, c.shared['ckpt']['bevdepth'],
+                    '--out', c.write('f', 'x') / 'onnx'], ['{sb}/f']),
     # ---------------------------------------------------- diagnose-stereo
     Case('diagnose-stereo-missing-checkpoint', 'missing input',
          lambda c: ['diagnose-stereo', IABEV_CFG, c.sb / 'nope.pth'],
