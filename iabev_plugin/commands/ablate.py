@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import argparse
 
-from mmengine.config import DictAction
+from iabev_plugin.utils.config import CfgOptionsAction
 
 
 def _world(p, prefix: str, default: dict) -> None:
@@ -54,7 +54,7 @@ def add_parser(sub) -> None:
     p.add_argument('--holdout-scenes', type=int, default=None,
                    help='train scenes held out by --select (default '
                    f'{HOLDOUT_SCENES}; the last ones by name)')
-    p.add_argument('--cfg-options', nargs='+', action=DictAction,
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction,
                    help='overrides applied to every arm (e.g. a reading)')
     p.set_defaults(func=run)
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mmengine.config import DictAction
+from iabev_plugin.utils.config import CfgOptionsAction
 
 
 def add_parser(sub) -> None:
@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
     p.add_argument('--data-root', default=None)
     p.add_argument('--max-samples', type=int, default=None)
     p.add_argument('--out', default=None, help='JSON of the result')
-    p.add_argument('--cfg-options', nargs='+', action=DictAction)
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.set_defaults(func=run)
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from mmengine.config import DictAction
+from iabev_plugin.utils.config import CfgOptionsAction
 
 
 def add_parser(sub) -> None:
@@ -28,7 +28,7 @@ def add_parser(sub) -> None:
                         '%(default)s)')
     p.add_argument('--threads', type=int, default=None,
                    help='onnxruntime intra-op threads (default: torch\'s)')
-    p.add_argument('--cfg-options', nargs='+', action=DictAction)
+    p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.set_defaults(func=run)
 
 

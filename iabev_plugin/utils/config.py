@@ -13,16 +13,26 @@ from mmengine.config import Config, DictAction
 
 
 class CfgOptionsAction(DictAction):
-    """mmengine's ``DictAction`` that refuses an item without ``=`` with a
-    usage error naming it (mmengine raises a bare ``ValueError``)."""
+    """mmengine's ``DictAction`` that refuses a malformed item with a usage
+    error naming it: no ``=`` (mmengine raises a bare ``ValueError``), an
+    unbalanced bracket (mmengine fails an ``assert``)."""
 
     def __call__(self, parser: argparse.ArgumentParser,
                  namespace: argparse.Namespace, values, option_string=None):
+        flag = option_string or self.dest
         for item in values or []:
             if '=' not in item or item.startswith('='):
-                parser.error(f'{option_string or self.dest}: expected '
-                             f'KEY=VALUE, got {item!r}')
-        super().__call__(parser, namespace, values, option_string)
+                parser.error(f'{flag}: expected KEY=VALUE, got {item!r}')
+            value = item.split('=', 1)[1]
+            for left, right in ('()', '[]'):
+                if value.count(left) != value.count(right):
+                    parser.error(f'{flag}: {item!r}: unbalanced {left}{right} '
+                                 'brackets in the value')
+        try:
+            super().__call__(parser, namespace, values, option_string)
+        except (AssertionError, ValueError, SyntaxError, IndexError) as err:
+            parser.error(f'{flag}: cannot parse {" ".join(values)!r}: '
+                         f'{err or type(err).__name__}')
 
 
 def _flatten(cfg: Any, prefix: str = '') -> Dict[str, Any]:
