@@ -60,3 +60,76 @@ def register_safe_checkpoint_loader() -> None:
     """Make mmengine load local checkpoints with :func:`load_from_local_safe`."""
     CheckpointLoader.register_scheme(prefixes='', loader=load_from_local_safe,
                                      force=True)
+
+
+# ------------------------------------------------------------------ saving
+def atomic_checkpoint_path(out_dir: str, filename: str):
+    """:func:`iabev_plugin.utils.io.atomic_path` of ``out_dir/filename``: the
+    checkpoint is written to a temporary name in the same folder, fsynced and
+    renamed, so a kill or a full disk during the write never leaves a short
+    ``.pth`` under the final name (mmengine writes it in place)."""
+    from iabev_plugin.utils.io import atomic_path
+    return atomic_path(osp.join(out_dir, filename))
+
+
+def write_last_checkpoint(work_dir: str, checkpoint_path: str) -> None:
+    """``work_dir/last_checkpoint`` (the path ``--resume`` continues from),
+    written atomically."""
+    from iabev_plugin.utils.io import atomic_write
+    with atomic_write(osp.join(work_dir, 'last_checkpoint')) as f:
+        f.write(checkpoint_path)
+
+
+def _register_atomic_hook():
+    from mmengine.dist import is_main_process
+    from mmengine.hooks import CheckpointHook
+
+    from iabev_plugin.registry import HOOKS
+
+    @HOOKS.register_module(force=True)
+    class AtomicCheckpointHook(CheckpointHook):
+        """mmengine's ``CheckpointHook`` whose ``last_checkpoint`` file is
+        written atomically (the checkpoint itself is, through
+        :meth:`iabev_plugin.engine.CheckedRunner.save_checkpoint`).
+
+        :class:`~iabev_plugin.engine.CheckedRunner` puts it in place of a
+        config's ``CheckpointHook`` (same arguments)."""
+
+        def _save_checkpoint_with_step(self, runner, step, meta):
+            # mmengine 0.10.7's method, but for the last lines: it wrote
+            # last_checkpoint with a plain open(..., 'w').
+            if self.max_keep_ckpts > 0:
+                if len(self.keep_ckpt_ids) > 0 and \
+                        self.keep_ckpt_ids[-1] == step:
+                    pass
+                else:
+                    if len(self.keep_ckpt_ids) == self.max_keep_ckpts:
+                        _step = self.keep_ckpt_ids.popleft()
+                        if is_main_process():
+                            ckpt_path = self.file_backend.join_path(
+                                self.out_dir, self.filename_tmpl.format(_step))
+                            if self.file_backend.isfile(ckpt_path):
+                                self.file_backend.remove(ckpt_path)
+                            elif self.file_backend.isdir(ckpt_path):
+                                self.file_backend.rmtree(ckpt_path)
+                    self.keep_ckpt_ids.append(step)
+                    runner.message_hub.update_info('keep_ckpt_ids',
+                                                   list(self.keep_ckpt_ids))
+            ckpt_filename = self.filename_tmpl.format(step)
+            self.last_ckpt = self.file_backend.join_path(self.out_dir,
+                                                         ckpt_filename)
+            runner.message_hub.update_info('last_ckpt', self.last_ckpt)
+            runner.save_checkpoint(
+                self.out_dir, ckpt_filename, self.file_client_args,
+                save_optimizer=self.save_optimizer,
+                save_param_scheduler=self.save_param_scheduler,
+                meta=meta, by_epoch=self.by_epoch,
+                backend_args=self.backend_args, **self.args)
+            if not is_main_process():
+                return
+            write_last_checkpoint(runner.work_dir, self.last_ckpt)
+
+    return AtomicCheckpointHook
+
+
+AtomicCheckpointHook = _register_atomic_hook()

@@ -14,8 +14,10 @@ Missing or unexpected keys are an error unless the config says
 """
 from __future__ import annotations
 
-from typing import Callable, Union
+import os.path as osp
+from typing import Callable, Dict, Optional, Union
 
+from mmengine.dist import master_only
 from mmengine.model import is_model_wrapper
 from mmengine.runner import Runner
 
@@ -23,6 +25,10 @@ from iabev_plugin.registry import RUNNERS
 from iabev_plugin.utils.validation import (checkpoint_state_dict,
                                            load_state_dict_checked,
                                            read_checkpoint)
+
+# mmengine's checkpoint hook, replaced by the one that writes
+# ``last_checkpoint`` atomically (same arguments).
+_PLAIN_CHECKPOINT_HOOKS = ('CheckpointHook', 'mmengine.CheckpointHook')
 
 # What a checkpoint needs to resume training from it.
 RESUME_META_KEYS = ('epoch', 'iter')
@@ -45,6 +51,42 @@ class CheckedRunner(Runner):
         runner = super().from_cfg(cfg)
         runner.strict_load = bool(cfg.get('load_strict', True))
         return runner
+
+    def register_default_hooks(self, hooks: Optional[Dict] = None) -> None:
+        """mmengine's default hooks, with :class:`~iabev_plugin.engine.
+        checkpoint.AtomicCheckpointHook` for a plain ``CheckpointHook``."""
+        hooks = dict(hooks or {})
+        ckpt = hooks.get('checkpoint', dict(type='CheckpointHook', interval=1))
+        if isinstance(ckpt, dict) and ckpt.get('type') in \
+                _PLAIN_CHECKPOINT_HOOKS:
+            hooks['checkpoint'] = dict(ckpt, type='iabev.AtomicCheckpointHook')
+        super().register_default_hooks(hooks)
+
+    def save_checkpoint(self, out_dir: str, filename: str, *args,
+                        **kwargs) -> None:
+        """mmengine's ``save_checkpoint``, written to a temporary name in
+        ``out_dir`` (fsynced, then renamed): an interruption, a kill or a
+        full disk never leaves a short checkpoint under ``filename``."""
+        from iabev_plugin.engine.checkpoint import atomic_checkpoint_path
+        from iabev_plugin.utils.validation import is_url
+        if is_url(out_dir):         # a remote backend: its own semantics
+            return super().save_checkpoint(out_dir, filename, *args, **kwargs)
+        with atomic_checkpoint_path(out_dir, filename) as tmp:
+            super().save_checkpoint(out_dir, tmp.name, *args, **kwargs)
+
+    @master_only
+    def dump_config(self) -> None:
+        """mmengine's config dump into the work dir, except over the config
+        file itself (``iabev train work_dirs/x/x.py --work-dir work_dirs/x``
+        would replace the user's file by the merged dump)."""
+        from iabev_plugin.utils.io import resolved
+        name = self.cfg.filename
+        if name is not None and resolved(osp.join(
+                self.work_dir, osp.basename(name))) == resolved(name):
+            self.logger.info(f'config {name} is in the work dir already; '
+                             'not dumped over it')
+            return
+        super().dump_config()
 
     def load_checkpoint(self,
                         filename: str,
