@@ -22,6 +22,10 @@ def add_parser(sub) -> None:
     p.add_argument('--launcher', choices=['none', 'pytorch', 'slurm', 'mpi'],
                    default='none', help='distributed launcher (torchrun: pytorch)')
     add_strict_argument(p)
+    p.add_argument('--force', action='store_true',
+                   help='train in a work dir that holds the checkpoints of '
+                   'another config\'s run (they are overwritten); without '
+                   'it such a work dir is refused')
     p.set_defaults(func=run)
 
 
@@ -100,6 +104,11 @@ def run(args: argparse.Namespace) -> int:
         cfg.resume, cfg.load_from = True, args.resume
     elif cfg.get('load_from') and not is_url(cfg.load_from):
         check_input_file(cfg.load_from, 'load_from: checkpoint')
+    from ..engine.work_dir import claim_work_dir
+    # the checkpoints of another run are not overwritten (a config inside
+    # the work dir is not dumped over: CheckedRunner.dump_config)
+    claim_work_dir(cfg, args.config, resume=bool(cfg.get('resume')),
+                   force=args.force)
     runner = build_runner(cfg)
     runner.train()
     return 0

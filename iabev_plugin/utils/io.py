@@ -256,3 +256,19 @@ def check_outputs_apart(outputs: Mapping[str, Optional[PathLike]],
                 f'{out_what} {out_path} {relation} the {in_what} {inp}: the '
                 'command would replace what it reads, so it writes nothing; '
                 f'pick another {out_what}')
+
+
+def check_file_name_part(text: str, what: str) -> str:
+    """A piece of a file name (a prefix): no folder separator, no ``..``,
+    not empty and not hidden, so that the files it names stay in their
+    output folder.
+
+    Raises:
+        ValueError: naming ``what`` and the value.
+    """
+    if not isinstance(text, str) or not text or text.startswith('.') or \
+            any(sep in text for sep in ('/', '\\', os.sep, '\0')):
+        raise ValueError(f'{what} {text!r}: expected a plain file-name part '
+                         '(no "/", "\\", leading "." or ".."), so that the '
+                         'output stays in its folder')
+    return text

@@ -439,8 +439,19 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
     """
     from nuscenes.utils.splits import create_splits_scenes
 
+    from iabev_plugin.utils.io import check_file_name_part, check_outputs_apart
     root = Path(root)
     check_output_dir(out_dir, '--out')
+    check_file_name_part(prefix, '--prefix')
+    # the info files must not replace anything the conversion reads (the
+    # tables, a sample file): compared after resolving links
+    outputs = {f'info file {prefix}_infos_{split}.pkl':
+               Path(out_dir) / f'{prefix}_infos_{split}.pkl'
+               for split in ('train', 'val', 'test')}
+    check_outputs_apart(outputs, {'database tables': root / version,
+                                  'sensor data': root / 'samples',
+                                  'sweeps': root / 'sweeps',
+                                  'maps': root / 'maps'})
     nusc = load_nuscenes(root, version, verbose=False)
     splits = create_splits_scenes()
     by_name = {scene['name']: scene for scene in nusc.scene}
@@ -494,4 +505,9 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
         for tmp, (split, infos) in zip(tmps, results.items()):
             with open(tmp, 'wb') as f:
                 pickle.dump(infos, f, protocol=pickle.HIGHEST_PROTOCOL)
+    # info files written into a synthetic world are the world's to replace
+    # (make-synthetic --overwrite deletes them while unchanged)
+    from iabev_plugin.datasets.synthetic.generator import \
+        register_derived_files
+    register_derived_files(out_dir, list(paths.values()))
     return paths

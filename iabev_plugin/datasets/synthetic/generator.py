@@ -6,6 +6,7 @@ place at the very end, so a failure never leaves a partial database.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -19,7 +20,7 @@ import cv2
 import numpy as np
 
 from ...structures.classes import NUSCENES_CLASSES
-from ...utils.io import atomic_write, remove_stale_temporaries
+from ...utils.io import apply_umask, atomic_write, remove_stale_temporaries
 from ...utils.validation import check_output_dir
 from ..instance_files import dump_instances2d
 from . import rig as rig_mod
@@ -47,6 +48,19 @@ DEFAULT_IMAGE_SIZE = (256, 704)
 SUPPORTED_VERSIONS = ('v1.0-trainval', 'v1.0-mini')
 SEGMENTOR_FILE = 'instances2d/segmentor.json'
 AUTO_WORKERS_MIN_FRAMES = 50          # smaller worlds render in-process
+# Image size limits.  Rendering one camera frame holds about this many bytes
+# a pixel at its peak (z-buffer, shading, masks, LiDAR depth in float64;
+# measured: 187 B/px marginal, peak RSS growth 256 B/px at 1024x2048), per
+# rendering process; a size whose frames do not fit the available memory is
+# refused before anything is allocated.  MAX_IMAGE_PIXELS is a fixed cap
+# (16 M pixels: 4096x4096, ten times a nuScenes camera's 1600x900) so that
+# the limit does not depend on the machine for absurd sizes.
+RENDER_BYTES_PER_PIXEL = 256
+MAX_IMAGE_PIXELS = 4096 * 4096
+# The world's own list of the files it wrote ({relative path: [size,
+# sha256]}), and the files written into it afterwards by create-data
+# (``derived``): --overwrite deletes exactly these, unchanged.
+MANIFEST_FILE = 'synthetic_world.files.json'
 # Tables whose records belong to one scene (merged from worker processes).
 PER_SCENE_TABLES = ('log', 'calibrated_sensor', 'sample', 'ego_pose', 'sample_data',
                     'sample_annotation', 'instance', 'scene')
@@ -424,8 +438,7 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
     if not 1 <= num_cams <= len(CAMERA_NAMES):
         raise ValueError(f'num_cams: expected 1..{len(CAMERA_NAMES)}, got '
                          f'{num_cams}')
-    if len(image_size) != 2 or min(image_size) < 16:
-        raise ValueError(f'image_size: expected (H, W) >= 16, got {image_size}')
+    check_image_size(image_size)
     if num_val_scenes is None:
         num_val_scenes = default_num_val_scenes(num_scenes)
     if not 0 <= num_val_scenes <= num_scenes:
@@ -439,7 +452,13 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         raise ValueError(f'lidar_beams >= 2 and lidar_azimuth_bins >= 8 expected, got '
                          f'{lidar_beams}, {lidar_azimuth_bins}')
     names = scene_names(num_scenes, num_val_scenes, version)
+    workers = _resolve_workers(num_workers, cfg)
+    check_render_memory(cfg.image_size, workers)
     out = check_output_dir(Path(out_dir), 'output')
+    # A symbolic link to a world: the world it points to is replaced (in its
+    # own folder), the link stays (moving the link itself aside would leave
+    # it behind as a hidden folder and the world untouched).
+    out = Path(os.path.realpath(out))
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise ValueError(f'output {out} exists and is not empty; pass '
@@ -455,7 +474,7 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         db = Database(cfg.seed)
         segmentor: Dict[str, list] = {}
         summaries = _render_scenes(db, cfg, tmp, names, segmentor, progress,
-                                   _resolve_workers(num_workers, cfg))
+                                   workers)
         _write_map(db, tmp)
         db.write(tmp / version)
         dump_instances2d(segmentor, tmp / SEGMENTOR_FILE, NUSCENES_CLASSES)
@@ -476,6 +495,8 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         meta['scenes'] = summaries
         with atomic_write(tmp / 'synthetic_world.json') as f:
             json.dump(meta, f, indent=1)
+        write_manifest(tmp)
+        apply_umask(tmp, directory=True)
         _swap_into_place(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
@@ -596,21 +617,123 @@ def _partial_pattern(name: str) -> str:
     return rf'\.{re.escape(name)}\.(?:tmp|old)-(?:(?P<pid>\d+)-)?[0-9a-f]{{8}}'
 
 
-# What a world folder may hold besides the world: the info files
-# `iabev create-data nuscenes --out <world>` (and the demo) write into it,
-# and the temporaries of an interrupted atomic write.
-_WORLD_EXTRA = re.compile(r'[^/]+_infos_[^/]+\.pkl|(?:.*/)?\.[^/]+\.tmp')
+def check_image_size(image_size: Sequence[int]) -> None:
+    """(H, W) integers >= 16 with H * W <= ``MAX_IMAGE_PIXELS``.
+
+    Raises:
+        ValueError: naming the size and the limit (nothing is allocated).
+    """
+    if len(image_size) != 2 or min(image_size) < 16:
+        raise ValueError(f'image_size: expected (H, W) >= 16, got {image_size}')
+    h, w = (int(v) for v in image_size)
+    if h * w > MAX_IMAGE_PIXELS:
+        raise ValueError(
+            f'image_size {h}x{w}: {h * w:,} pixels is more than the '
+            f'{MAX_IMAGE_PIXELS:,} pixels (e.g. 4096x4096) a synthetic camera '
+            f'may have (rendering holds ~{RENDER_BYTES_PER_PIXEL} bytes a '
+            f'pixel: {_gib(h * w * RENDER_BYTES_PER_PIXEL)})')
 
 
-def _world_file_pattern(version: str) -> 're.Pattern':
-    from ...structures.classes import CAMERA_NAMES
-    from ..converters.nuscenes_converter import NUSCENES_TABLES
-    channels = '|'.join(map(re.escape, (*CAMERA_NAMES, 'LIDAR_TOP')))
-    tables = '|'.join(NUSCENES_TABLES)
-    return re.compile(
-        rf'synthetic_world\.json|{re.escape(version)}/(?:{tables})\.json|'
-        rf'samples/(?:{channels})/[^/]+\.(?:jpg|pcd\.bin)|maps/[^/]+\.png|'
-        rf'{re.escape(SEGMENTOR_FILE)}')
+def _gib(num_bytes: float) -> str:
+    return f'{num_bytes / 2 ** 30:.1f} GiB'
+
+
+def available_memory() -> Optional[int]:
+    """Bytes of memory available to new allocations (``MemAvailable``), None
+    where the platform does not say."""
+    try:
+        with open('/proc/meminfo') as f:
+            for line in f:
+                if line.startswith('MemAvailable:'):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf('SC_AVPHYS_PAGES') * os.sysconf('SC_PAGE_SIZE')
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_render_memory(image_size: Sequence[int], workers: int,
+                        available: Optional[int] = None) -> None:
+    """Refuse an image size whose frames (``workers`` at a time) need more
+    memory than is available, before rendering starts.
+
+    Raises:
+        ValueError: naming the size, the memory needed and available, and
+            the largest square-ish size that fits.
+    """
+    available = available_memory() if available is None else available
+    if available is None:
+        return
+    h, w = (int(v) for v in image_size)
+    need = h * w * RENDER_BYTES_PER_PIXEL * max(1, workers)
+    if need > available:
+        fit = int(available / (RENDER_BYTES_PER_PIXEL * max(1, workers)))
+        raise ValueError(
+            f'image_size {h}x{w}: rendering needs about {_gib(need)} '
+            f'({RENDER_BYTES_PER_PIXEL} bytes a pixel x {workers} '
+            f'process(es)), but {_gib(available)} of memory is available; '
+            f'at most {fit:,} pixels a camera here (fewer --scenes render in '
+            'fewer processes)')
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, 'rb') as f:
+        for block in iter(lambda: f.read(1 << 20), b''):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _file_entry(path: Path) -> List:
+    return [path.stat().st_size, _sha256(path)]
+
+
+def write_manifest(root: Path) -> None:
+    """Write ``MANIFEST_FILE``: every file under ``root`` (the world just
+    rendered, before it is renamed into place) with its size and SHA-256."""
+    files = {}
+    for path in sorted(root.rglob('*')):
+        if path.is_file() and not path.is_symlink():
+            files[path.relative_to(root).as_posix()] = _file_entry(path)
+    with atomic_write(root / MANIFEST_FILE) as f:
+        json.dump({'generator': GENERATOR_NAME, 'files': files,
+                   'derived': {}}, f, indent=0, sort_keys=True)
+
+
+def read_manifest(root: Path) -> Optional[dict]:
+    """The world's manifest, None if it has none (or it is unreadable)."""
+    try:
+        manifest = json.loads((Path(root) / MANIFEST_FILE).read_text())
+    except (OSError, ValueError):
+        return None
+    if not (isinstance(manifest, dict)
+            and isinstance(manifest.get('files'), dict)
+            and isinstance(manifest.get('derived', {}), dict)):
+        return None
+    return manifest
+
+
+def register_derived_files(root: PathLike, paths: Sequence[PathLike]) -> None:
+    """Record files written into a world after it was rendered (the info
+    files of ``create-data --out WORLD``) in its manifest, so that
+    ``--overwrite`` may delete them as long as they are unchanged.  Files
+    outside ``root``, or a ``root`` that is no world with a manifest, are
+    left alone."""
+    root = Path(os.path.realpath(root))
+    manifest = read_manifest(root)
+    if manifest is None or not is_synthetic_world(root):
+        return
+    derived = dict(manifest.get('derived', {}))
+    for path in paths:
+        path = Path(os.path.realpath(path))
+        if root not in path.parents or not path.is_file():
+            continue
+        derived[path.relative_to(root).as_posix()] = _file_entry(path)
+    manifest['derived'] = derived
+    with atomic_write(root / MANIFEST_FILE) as f:
+        json.dump(manifest, f, indent=0, sort_keys=True)
 
 
 def is_synthetic_world(path: PathLike) -> bool:
@@ -625,11 +748,13 @@ def is_synthetic_world(path: PathLike) -> bool:
 
 
 def check_replaceable_world(out: Path) -> None:
-    """``overwrite`` replaces only what this generator wrote.
+    """``overwrite`` deletes exactly what the world's manifest lists.
 
-    ``out`` must hold a synthetic world (marker file) and nothing else but
-    the files of a world (tables, samples, maps, segmentor file) and info
-    files written into it; otherwise nothing is deleted.
+    ``out`` must hold a synthetic world (marker file) with its manifest
+    (``MANIFEST_FILE``), and every file in it must be one the manifest
+    lists, unchanged (same size and SHA-256): the world's own files and the
+    info files create-data registered.  Anything else (a file the user added
+    or edited, a folder link) means nothing is deleted.
 
     Raises:
         ValueError: naming the folder and (some of) the foreign files.
@@ -640,24 +765,41 @@ def check_replaceable_world(out: Path) -> None:
             'synthetic_world.json written by `iabev make-synthetic`), so it is '
             'not replaced and nothing in it was deleted; pick an empty or new '
             '--out')
-    meta = json.loads((out / 'synthetic_world.json').read_text())
-    known = _world_file_pattern(str(meta.get('version', '')))
-    foreign = []
+    manifest = read_manifest(out)
+    if manifest is None:
+        raise ValueError(
+            f'--overwrite: {out} holds a synthetic world without a file '
+            f'manifest ({MANIFEST_FILE}; written by an older version), so '
+            'which files are its own is not known and nothing was deleted. '
+            'Delete it yourself, or pick another --out')
+    listed = {**manifest['files'], **manifest.get('derived', {}),
+              MANIFEST_FILE: None}
+    foreign, changed = [], []
     for dirpath, dirnames, filenames in os.walk(out):
         rel_dir = Path(dirpath).relative_to(out)
         for name in filenames + [d for d in dirnames
                                  if os.path.islink(os.path.join(dirpath, d))]:
             rel = (rel_dir / name).as_posix()
-            if not (known.fullmatch(rel) or _WORLD_EXTRA.fullmatch(rel)):
+            path = Path(dirpath) / name
+            if rel not in listed or path.is_symlink():
                 foreign.append(rel)
-    if foreign:
-        foreign.sort()
-        shown = ', '.join(foreign[:5]) + (f' (and {len(foreign) - 5} more)'
-                                          if len(foreign) > 5 else '')
+            elif listed[rel] is not None and \
+                    (path.stat().st_size != listed[rel][0]
+                     or _sha256(path) != listed[rel][1]):
+                changed.append(rel)
+    problems = []
+    for what, names in (('files the world did not write', foreign),
+                        ('files changed since it wrote them', changed)):
+        if names:
+            names.sort()
+            shown = ', '.join(names[:5]) + (f' (and {len(names) - 5} more)'
+                                            if len(names) > 5 else '')
+            problems.append(f'{what}: {shown}')
+    if problems:
         raise ValueError(
-            f'--overwrite: {out} holds a synthetic world but also files the '
-            f'world does not have: {shown}; nothing was deleted. Move them '
-            'away, or pick another --out')
+            f'--overwrite: {out} holds a synthetic world but also '
+            f'{"; ".join(problems)}; nothing was deleted. Move them away, or '
+            'pick another --out')
 
 
 def _swap_into_place(tmp: Path, out: Path) -> None:

@@ -286,7 +286,13 @@ def test_output_folder_rules(tmp_path, monkeypatch):
     (out / 'junk.txt').unlink()
     gen.make_synthetic_world(out, **kw)
     assert gen.is_synthetic_world(out)
+    # an info file the user wrote is kept (refused); one that create-data
+    # wrote into the world (registered in its manifest) is the world's
     (out / 'nuscenes_infos_train.pkl').write_bytes(b'infos of this world')
+    with pytest.raises(ValueError, match=r'did not write: nuscenes_infos_train'
+                       r'\.pkl; nothing was deleted'):
+        gen.make_synthetic_world(out, overwrite=True, seed=1, **kw)
+    gen.register_derived_files(out, [out / 'nuscenes_infos_train.pkl'])
     gen.make_synthetic_world(out, overwrite=True, seed=1, **kw)
     assert (out / 'v1.0-trainval/scene.json').is_file()
     assert not (out / 'nuscenes_infos_train.pkl').exists()
