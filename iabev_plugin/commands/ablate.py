@@ -6,14 +6,16 @@ from __future__ import annotations
 
 import argparse
 
+from iabev_plugin.utils.cli_args import UniqueValues, int_in
 from iabev_plugin.utils.config import CfgOptionsAction
 
 
 def _world(p, prefix: str, default: dict) -> None:
-    p.add_argument(f'--{prefix}-seed', type=int, default=default['seed'])
-    p.add_argument(f'--{prefix}-scenes', type=int,
+    p.add_argument(f'--{prefix}-seed', type=int_in(0),
+                   default=default['seed'])
+    p.add_argument(f'--{prefix}-scenes', type=int_in(1),
                    default=default['num_scenes'])
-    p.add_argument(f'--{prefix}-samples-per-scene', type=int,
+    p.add_argument(f'--{prefix}-samples-per-scene', type=int_in(1),
                    default=default['samples_per_scene'])
 
 
@@ -36,14 +38,15 @@ def add_parser(sub) -> None:
                    help='where the worlds (and the cached warm start) live')
     _world(p, 'pretrain', PRETRAIN_WORLD)
     _world(p, 'eval', EVAL_WORLD)
-    p.add_argument('--image-size', type=int, nargs=2, metavar=('H', 'W'),
+    p.add_argument('--image-size', type=int_in(16), nargs=2, metavar=('H', 'W'),
                    default=list(EVAL_WORLD['image_size']))
-    p.add_argument('--pretrain-iters', type=int, default=None,
+    p.add_argument('--pretrain-iters', type=int_in(1), default=None,
                    help="warm-start iterations (default: the BEVDepth CPU "
                    "config's own schedule)")
-    p.add_argument('--iters', type=int, default=400,
+    p.add_argument('--iters', type=int_in(1), default=400,
                    help='fine-tuning iterations of every arm')
-    p.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2])
+    p.add_argument('--seeds', type=int_in(0), nargs='+', default=[0, 1, 2],
+                   action=UniqueValues, help='training seeds (distinct)')
     p.add_argument('--arms', nargs='+', default=None,
                    help=f'groups ({", ".join(GROUPS)}; default table3) and / '
                    'or arm names, e.g. --arms table4, --arms baseline iabev')
@@ -51,7 +54,7 @@ def add_parser(sub) -> None:
                    help='selection split: fine-tune on the evaluation '
                    "world's train scenes minus --holdout-scenes, evaluate on "
                    'those held-out scenes (never on val)')
-    p.add_argument('--holdout-scenes', type=int, default=None,
+    p.add_argument('--holdout-scenes', type=int_in(1), default=None,
                    help='train scenes held out by --select (default '
                    f'{HOLDOUT_SCENES}; the last ones by name)')
     p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction,

@@ -9,6 +9,8 @@ in the augmented LiDAR(T) frame the model sees.
 from __future__ import annotations
 
 import argparse
+
+from iabev_plugin.utils.cli_args import float_in, int_in
 import copy
 from typing import Any, Dict, Optional, Sequence, Tuple
 
@@ -22,22 +24,26 @@ SIDE_GAP = 8          # pixels between the camera mosaic and the BEV
 MIN_BEV_PIXELS = 400  # the BEV is as tall as the camera rows, at least this
 HEADER_HEIGHT = 34    # title strip over the whole picture
 HEADER_TEXT_SCALE = 0.6
+# --scale range: below, a 256x704 tile is under 13 pixels high (the boxes and
+# labels cannot be drawn); above, six tiles make a picture of ~100 M pixels.
+MIN_SCALE = 0.05
+MAX_SCALE = 8.0
 
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
         'browse', help='draw one dataset sample (cameras + BEV) to a picture')
     p.add_argument('config', help='mmengine config file')
-    p.add_argument('--index', type=int, default=0,
+    p.add_argument('--index', type=int_in(0), default=0,
                    help='sample index in the dataset (default 0)')
     p.add_argument('--out', required=True,
                    help='output picture (.png or .jpg)')
     p.add_argument('--split', choices=['train', 'val', 'test'],
                    default='train', help='which dataloader\'s dataset to '
                    'build (default train: shows the training augmentation)')
-    p.add_argument('--scale', type=float, default=1.0,
+    p.add_argument('--scale', type=float_in(MIN_SCALE, MAX_SCALE), default=1.0,
                    help='size of the camera tiles relative to the pipeline '
-                   'images (default 1)')
+                   f'images ({MIN_SCALE}..{MAX_SCALE}; default 1)')
     p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction,
                    help='override config keys, e.g. '
                    'train_dataloader.dataset.data_root=data/x')

@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from iabev_plugin.utils.cli_args import float_in
+
 from ..structures.classes import NUSCENES_CLASSES
 
 
@@ -30,7 +32,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    metavar='COCO_NAME=CLASS', help='rename COCO categories, e.g. person=pedestrian')
     p.add_argument('--skip-unknown', action='store_true',
                    help='drop detections whose category is not in --classes')
-    p.add_argument('--score-thr', type=float, default=0.0)
+    p.add_argument('--score-thr', type=float_in(0.0, 1.0), default=0.0,
+                   help='keep detections scoring at least this (0..1)')
     p.set_defaults(func=run)
     return p
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 
+from iabev_plugin.utils.cli_args import int_in
 from iabev_plugin.utils.config import CfgOptionsAction
 
 
@@ -20,22 +21,22 @@ def add_parser(sub) -> None:
                    help='the BEVDepth config (warm start and baseline arm)')
     p.add_argument('--work-dir', default='work_dirs/demo')
     p.add_argument('--data-root', default='data/synthetic_demo')
-    p.add_argument('--scenes', type=int, default=DEFAULT_WORLD['num_scenes'])
-    p.add_argument('--samples-per-scene', type=int,
+    p.add_argument('--scenes', type=int_in(1), default=DEFAULT_WORLD['num_scenes'])
+    p.add_argument('--samples-per-scene', type=int_in(1),
                    default=DEFAULT_WORLD['samples_per_scene'])
-    p.add_argument('--image-size', type=int, nargs=2, metavar=('H', 'W'),
+    p.add_argument('--image-size', type=int_in(16), nargs=2, metavar=('H', 'W'),
                    default=list(DEFAULT_WORLD['image_size']))
-    p.add_argument('--seed', type=int, default=DEFAULT_WORLD['seed'])
+    p.add_argument('--seed', type=int_in(0), default=DEFAULT_WORLD['seed'])
     p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.add_argument('--pretrain-data-root', default=None,
                    help='the pre-training world (default: <data-root>_pretrain)')
-    p.add_argument('--pretrain-seed', type=int, default=PRETRAIN_SEED,
+    p.add_argument('--pretrain-seed', type=int_in(0), default=PRETRAIN_SEED,
                    help='seed of the pre-training world (its other parameters '
                    'are the demo world\'s)')
-    p.add_argument('--warm-start-iters', type=int, default=WARM_START_ITERS)
-    p.add_argument('--iters', type=int, default=FINE_TUNE_ITERS,
+    p.add_argument('--warm-start-iters', type=int_in(1), default=WARM_START_ITERS)
+    p.add_argument('--iters', type=int_in(1), default=FINE_TUNE_ITERS,
                    help='fine-tuning iterations of each arm')
-    p.add_argument('--train-seed', type=int, default=0)
+    p.add_argument('--train-seed', type=int_in(0), default=0)
     p.add_argument('--from-scratch', action='store_true',
                    help='the earlier demo: train --config from scratch with '
                    'its own schedule (no warm start)')

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from iabev_plugin.utils.cli_args import int_in
 from iabev_plugin.utils.config import CfgOptionsAction
 
 
@@ -14,7 +15,7 @@ def add_parser(sub) -> None:
     p.add_argument('config')
     p.add_argument('checkpoint')
     p.add_argument('--data-root', default=None)
-    p.add_argument('--max-samples', type=int, default=None)
+    p.add_argument('--max-samples', type=int_in(1), default=None)
     p.add_argument('--out', default=None, help='JSON of the result')
     p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.set_defaults(func=run)

@@ -4,7 +4,23 @@ from __future__ import annotations
 
 import argparse
 
+from iabev_plugin.utils.cli_args import int_in
 from iabev_plugin.utils.config import CfgOptionsAction
+
+
+def _opset_range():
+    """Opsets the export can write: from the exporter's minimum (the BEV
+    pooling's ScatterElements(add) and the dynamo op library) to the
+    highest torch's ONNX exporter knows."""
+    from iabev_plugin.deploy.onnx_export import MIN_OPSET
+    try:
+        from torch.onnx._constants import ONNX_MAX_OPSET
+    except ImportError:          # a torch without the constant
+        ONNX_MAX_OPSET = MIN_OPSET
+    return MIN_OPSET, max(MIN_OPSET, int(ONNX_MAX_OPSET))
+
+
+OPSET_RANGE = _opset_range()
 
 
 def add_parser(sub) -> None:
@@ -21,12 +37,13 @@ def add_parser(sub) -> None:
     p.add_argument('checkpoint')
     p.add_argument('--out', required=True, metavar='DIR',
                    help='output folder (new, empty or a previous export)')
-    p.add_argument('--opset', type=int, default=18,
-                   help='ONNX opset (>= 18; default: %(default)s)')
-    p.add_argument('--samples', type=int, default=8, metavar='K',
+    p.add_argument('--opset', type=int_in(*OPSET_RANGE), default=18,
+                   help=f'ONNX opset ({OPSET_RANGE[0]}..{OPSET_RANGE[1]}; '
+                   'default: %(default)s)')
+    p.add_argument('--samples', type=int_in(1), default=8, metavar='K',
                    help='test-split samples of the parity run (default: '
                         '%(default)s)')
-    p.add_argument('--threads', type=int, default=None,
+    p.add_argument('--threads', type=int_in(1), default=None,
                    help='onnxruntime intra-op threads (default: torch\'s)')
     p.add_argument('--cfg-options', nargs='+', action=CfgOptionsAction)
     p.set_defaults(func=run)

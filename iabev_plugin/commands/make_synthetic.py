@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import argparse
 
+from iabev_plugin.utils.cli_args import int_in
+
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     from ..datasets.synthetic.generator import DEFAULT_IMAGE_SIZE, SUPPORTED_VERSIONS
@@ -12,16 +14,16 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                     'annotations, simulated 2D instance segmentor) as a nuScenes '
                     'database that nuscenes-devkit loads.')
     p.add_argument('--out', required=True, help='dataroot to create')
-    p.add_argument('--scenes', type=int, default=10, help='number of scenes (default 10)')
-    p.add_argument('--val-scenes', type=int, default=None,
+    p.add_argument('--scenes', type=int_in(1), default=10, help='number of scenes (default 10)')
+    p.add_argument('--val-scenes', type=int_in(0), default=None,
                    help='scenes with val-split names (default: one in five)')
-    p.add_argument('--samples-per-scene', type=int, default=30,
+    p.add_argument('--samples-per-scene', type=int_in(1), default=30,
                    help='2 Hz key frames per scene (default 30)')
-    p.add_argument('--cams', type=int, default=6, help='cameras, 1..6 (default 6)')
-    p.add_argument('--image-size', type=int, nargs=2, metavar=('H', 'W'),
+    p.add_argument('--cams', type=int_in(1, 6), default=6, help='cameras, 1..6 (default 6)')
+    p.add_argument('--image-size', type=int_in(16), nargs=2, metavar=('H', 'W'),
                    default=list(DEFAULT_IMAGE_SIZE),
                    help='image height and width (default %(default)s)')
-    p.add_argument('--seed', type=int, default=0)
+    p.add_argument('--seed', type=int_in(0), default=0)
     p.add_argument('--version', default='v1.0-trainval', choices=SUPPORTED_VERSIONS)
     p.add_argument('--moving-share', default=None, metavar='SHARES',
                    help="share of moving annotations per class: a preset "
