@@ -5,6 +5,7 @@ Table 5, the readings) on a synthetic world from a common warm start, on val
 from __future__ import annotations
 
 import argparse
+import os
 
 from iabev_plugin.utils.cli_args import UniqueValues, int_in
 from iabev_plugin.utils.config import CfgOptionsAction
@@ -75,6 +76,18 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f'--holdout-scenes: expected >= 1 held-out train '
                          f'scenes, got {holdout}')
     resolve_arms(args.arms)         # an unknown name fails before anything
+    from iabev_plugin.utils.io import check_outputs_apart
+    outputs = {'--work-dir': args.work_dir, '--out': args.out}
+    if args.out:
+        # the table and the plot go next to the JSON (run_ablation)
+        stem, ext = os.path.splitext(args.out)
+        if ext in ('.md', '.png'):
+            raise ValueError(f'--out {args.out}: the result JSON would be '
+                             f'replaced by the {ext} written beside it; '
+                             'name it NAME.json')
+        outputs.update({'--out table': stem + '.md',
+                        '--out picture': stem + '.png'})
+    check_outputs_apart(outputs, {'--data-dir': args.data_dir})
     size = tuple(args.image_size)
 
     def world(prefix):

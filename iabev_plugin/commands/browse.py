@@ -63,6 +63,8 @@ def run(args: argparse.Namespace) -> int:
                          f'{args.scale}')
     import cv2
     out = check_output_file(args.out, '--out')
+    from ..utils.io import check_outputs_apart
+    check_outputs_apart({'--out': out}, {'config': args.config})
     if not cv2.haveImageWriter(str(out)):
         raise ValueError(f'--out {out}: expected a picture file name such as '
                          'x.png or x.jpg (OpenCV writes no such format)')

@@ -40,6 +40,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     from ..datasets.instance_files import convert_coco_files
+    from ..utils.io import check_outputs_apart
+    check_outputs_apart({'--out': args.out},
+                        {'results file': args.results,
+                         '--images file': args.images})
     n = convert_coco_files(args.results, args.images, args.out, args.classes,
                            dict(args.category_map), args.skip_unknown, args.score_thr)
     print(f'{n} instances written to {args.out}')

@@ -24,6 +24,10 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     from iabev_plugin.apis.diagnose import diagnose_stereo
+    from iabev_plugin.utils.io import check_outputs_apart
+    check_outputs_apart({'--out': args.out},
+                        {'config': args.config, 'checkpoint': args.checkpoint,
+                         '--data-root': args.data_root})
     result = diagnose_stereo(args.config, args.checkpoint, args.data_root,
                              args.max_samples, args.out, args.cfg_options)
     keys = ('cells', 'mu_AbsRel', 'range_miss', 'median_sigma', 'mono_AbsRel',

@@ -78,8 +78,15 @@ def evaluate_file_devkit(results_json: str, data_root: str, version: str,
 
 def _run(args: argparse.Namespace) -> int:
     from iabev_plugin.evaluation.nuscenes_eval import format_summary_table
+    from iabev_plugin.utils.io import check_outputs_apart
     from iabev_plugin.utils.validation import check_output_dir
     check_output_dir(args.out, '--out')
+    check_outputs_apart(
+        {f'--out {name}': Path(args.out) / name
+         for name in (SUMMARY_FILE, DETAILS_FILE)},
+        {'results file': args.results, '--infos file': args.infos,
+         'database tables': None if args.data_root is None
+         else Path(args.data_root) / args.version})
     if args.backend == 'numpy':
         if args.infos is None:
             raise ValueError('--infos INFOS_PKL is required with the numpy '

@@ -52,6 +52,11 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     from iabev_plugin.deploy.onnx_export import PARITY_FILE, export_model
+    from iabev_plugin.utils.io import check_outputs_apart
+
+    # --out is replaced whole: it must not be, hold or lie in an input
+    check_outputs_apart({'--out': args.out},
+                        {'config': args.config, 'checkpoint': args.checkpoint})
 
     record = export_model(args.config, args.checkpoint, args.out,
                           opset=args.opset, samples=args.samples,
