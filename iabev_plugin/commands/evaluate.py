@@ -39,7 +39,7 @@ def evaluate_file(results_json: str, infos: str, out_dir: str) -> dict:
               "devkit's bicycle-rack filter is skipped")
     pred = results_to_arrays(results, {t: i for i, t in enumerate(tokens)},
                              ego, name=str(results_json))
-    result = evaluate_boxes(gt, pred, bike_racks=racks)
+    result = evaluate_boxes(gt, pred, bike_racks=racks, sample_tokens=tokens)
     summary = summary_with_meta(result.serialize(), meta)
     out = Path(out_dir)
     write_json(out / SUMMARY_FILE, summary)

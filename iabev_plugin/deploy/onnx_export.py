@@ -477,8 +477,12 @@ def export_model(config: str, checkpoint: str, out_dir: str,
         task_maps=[list(m) for m in wrapper.task_maps],
         outside_graph=OUTSIDE_GRAPH)
 
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f'.{out.name}.tmp-', dir=out.parent))
+    # through a link to a previous export: replace the folder it points to
+    # (moving the link aside would leave it behind); the umask's mode, not
+    # mkdtemp's 0700
+    from iabev_plugin.utils.io import make_temporary_dir
+    out = Path(os.path.realpath(out))
+    tmp = make_temporary_dir(out.parent, prefix=f'.{out.name}.tmp-')
     try:
         model_path = tmp / MODEL_FILE
         t0 = time.perf_counter()

@@ -691,7 +691,9 @@ class DetectionResult:
 def evaluate_boxes(gt: EvalBoxArrays, pred: EvalBoxArrays,
                    cfg: Optional[DetectionEvalConfig] = None,
                    bike_racks: Optional[BikeRacks] = None,
-                   apply_filter: bool = True) -> DetectionResult:
+                   apply_filter: bool = True,
+                   sample_tokens: Optional[Sequence[str]] = None
+                   ) -> DetectionResult:
     """Full nuScenes detection evaluation of ``pred`` against ``gt``.
 
     Args:
@@ -701,10 +703,12 @@ def evaluate_boxes(gt: EvalBoxArrays, pred: EvalBoxArrays,
         bike_racks: racks for the bicycle / motorcycle filter; None skips it.
         apply_filter: run :func:`filter_boxes` on both (False: the caller
             already filtered).
+        sample_tokens: the token of each sample index (errors name the
+            sample by its token, as the devkit does; default its index).
     """
     cfg = cfg or DetectionEvalConfig()
     start = time.time()
-    check_max_boxes(pred, cfg)
+    check_max_boxes(pred, cfg, sample_tokens)
     if not np.isfinite(pred.score).all():
         raise ValueError('predicted detection scores must be finite')
     if apply_filter:

@@ -262,4 +262,5 @@ class NuScenesDetectionMetric(BaseMetric):
                       "so the devkit's bicycle-rack filter is skipped",
                       logger='current', level=logging.WARNING)
         pred = global_to_arrays(columns, ego)
-        return evaluate_boxes(gt, pred, self.cfg, bike_racks=racks)
+        return evaluate_boxes(gt, pred, self.cfg, bike_racks=racks,
+                              sample_tokens=tokens)
