@@ -29,3 +29,143 @@ def test_traceback_on_request(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv('IABEV_TRACEBACK', '1')
     with pytest.raises(FileNotFoundError, match='no.json'):
         main(argv)
+
+
+# ------------------------------------------------------- the error boundary
+import os  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import iabev_plugin  # noqa: E402
+from iabev_plugin.cli import traceback_requested  # noqa: E402
+
+PACKAGE_ROOT = Path(iabev_plugin.__file__).resolve().parents[1]
+
+
+def test_iabev_traceback_is_a_boolean(tmp_path, monkeypatch, capsys):
+    for value, expected in (('1', True), ('true', True), ('YES', True),
+                            ('on', True), ('0', False), ('false', False),
+                            ('no', False), ('', False), (' Off ', False)):
+        assert traceback_requested({'IABEV_TRACEBACK': value}) is expected
+    assert traceback_requested({}) is False
+    argv = ['convert-instances', str(tmp_path / 'no.json'), '--images',
+            str(tmp_path / 'no.json'), '--out', str(tmp_path / 'o.json')]
+    monkeypatch.setenv('IABEV_TRACEBACK', '0')     # "0" was read as "show"
+    assert main(argv) == 2
+    assert capsys.readouterr().err.startswith('iabev convert-instances: error:')
+    monkeypatch.setenv('IABEV_TRACEBACK', 'maybe')
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["iabev convert-instances: error: IABEV_TRACEBACK='maybe': "
+                   'expected one of 1, 0, true, false, yes, no, on, off']
+
+
+# Every command that takes --cfg-options, with what it needs before them.
+_CFG_COMMANDS = {
+    'train': ['train', 'c.py'],
+    'test': ['test', 'c.py', 'k.pth'],
+    'browse': ['browse', 'c.py', '--out', 'x.png'],
+    'demo': ['demo'],
+    'ablate': ['ablate'],
+    'diagnose-stereo': ['diagnose-stereo', 'c.py', 'k.pth'],
+    'export': ['export', 'c.py', 'k.pth', '--out', 'o'],
+}
+
+
+@pytest.mark.parametrize('command', sorted(_CFG_COMMANDS))
+@pytest.mark.parametrize('item, expected', [
+    ('x', "--cfg-options: expected KEY=VALUE, got 'x'"),
+    ('=1', "--cfg-options: expected KEY=VALUE, got '=1'"),
+    ('a=[1,2', "--cfg-options: 'a=[1,2': unbalanced [] brackets"),
+    ('a=1,2]', "--cfg-options: 'a=1,2]': unbalanced [] brackets"),
+    # mmengine's parser recursed without end on this one
+    ('a=(1,[2)]', "--cfg-options: 'a=(1,[2)]': mismatched brackets"),
+])
+def test_cfg_options_errors_are_one_line_in_every_command(command, item,
+                                                          expected, capsys):
+    """Parsed during argument parsing, inside the boundary (mmengine's plain
+    DictAction failed an assert with a traceback)."""
+    assert main(_CFG_COMMANDS[command] + ['--cfg-options', item]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f'iabev {command}: error: '), err
+    assert expected in err[0]
+
+
+def test_usage_errors_are_one_line(capsys):
+    for argv, expected in ((['nope'], "iabev: error: argument COMMAND: "
+                            "invalid choice: 'nope'"),
+                           (['train'], 'iabev train: error: the following '
+                            'arguments are required: config'),
+                           (['make-synthetic', '--out', 'x', '--bogus'],
+                            'iabev: error: unrecognized arguments: --bogus')):
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith(expected), err
+
+
+def test_unexpected_errors_and_import_errors_are_one_line(monkeypatch, capsys,
+                                                          tmp_path):
+    import iabev_plugin.commands.convert_instances as ci
+
+    def bug(args):
+        raise RuntimeError('index out of range\nsecond line')
+    argv = ['convert-instances', 'r.json', '--images', 'i.json', '--out',
+            str(tmp_path / 'o.json')]
+    monkeypatch.setattr(ci, 'run', bug)
+    # the parser keeps the function it was built with: rebuild it per call
+    assert main(argv) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ['iabev convert-instances: internal error: RuntimeError: '
+                   'index out of range second line (IABEV_TRACEBACK=1 shows '
+                   'the traceback)']
+
+    def missing(args):
+        raise ModuleNotFoundError("No module named 'onnx'", name='onnx')
+    monkeypatch.setattr(ci, 'run', missing)
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        "iabev convert-instances: error: cannot import onnx"), err
+    monkeypatch.setenv('IABEV_TRACEBACK', 'yes')
+    with pytest.raises(ModuleNotFoundError):
+        main(argv)
+
+
+# Runs ``iabev make-synthetic`` with stdout a pipe nobody reads any more (as
+# in ``iabev test ... | head -2`` once head has exited); the command logs
+# through a handler made during the run, like mmengine's logger.
+_CLOSED_PIPE = r'''
+import logging, os, sys
+r, w = os.pipe()
+os.close(r)
+os.dup2(w, 1)
+import iabev_plugin.commands.make_synthetic as ms
+from iabev_plugin.cli import main
+original = ms.run
+def logged(args):
+    log = logging.getLogger('run')
+    log.addHandler(logging.StreamHandler(sys.stdout))
+    log.setLevel(logging.INFO)
+    for i in range(3):
+        log.info('line %d of the log', i)
+    print('x' * 100000)              # more than a pipe holds
+    return original(args)
+ms.run = logged
+code = main(sys.argv[1:])
+sys.stderr.write(f'exit {code}\n')
+sys.exit(code)
+'''
+
+
+def test_a_closed_output_pipe_is_not_an_error(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(PACKAGE_ROOT), OMP_NUM_THREADS='1')
+    env.pop('IABEV_TRACEBACK', None)
+    proc = subprocess.run(
+        [sys.executable, '-c', _CLOSED_PIPE, 'make-synthetic', '--out',
+         str(tmp_path / 'w'), '--scenes', '1', '--samples-per-scene', '1',
+         '--cams', '1', '--image-size', '32', '64', '--no-progress'],
+        capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stderr.strip().splitlines() == ['exit 0']   # no logging errors
+    assert (tmp_path / 'w' / 'synthetic_world.json').is_file()

@@ -23,16 +23,36 @@ class CfgOptionsAction(DictAction):
         for item in values or []:
             if '=' not in item or item.startswith('='):
                 parser.error(f'{flag}: expected KEY=VALUE, got {item!r}')
-            value = item.split('=', 1)[1]
-            for left, right in ('()', '[]'):
-                if value.count(left) != value.count(right):
-                    parser.error(f'{flag}: {item!r}: unbalanced {left}{right} '
-                                 'brackets in the value')
+            problem = _bracket_problem(item.split('=', 1)[1])
+            if problem:
+                parser.error(f'{flag}: {item!r}: {problem} in the value')
         try:
             super().__call__(parser, namespace, values, option_string)
-        except (AssertionError, ValueError, SyntaxError, IndexError) as err:
+        except (AssertionError, ValueError, SyntaxError, IndexError,
+                RecursionError) as err:
             parser.error(f'{flag}: cannot parse {" ".join(values)!r}: '
                          f'{err or type(err).__name__}')
+
+
+def _bracket_problem(value: str) -> str:
+    """What is wrong with the brackets of a ``--cfg-options`` value ('' if
+    nothing): mmengine's parser asserts on unbalanced ones and recurses
+    without end on interleaved ones (``(1,[2)]``)."""
+    pairs = {')': '(', ']': '['}
+    stack = []
+    for ch in value:
+        if ch in '([':
+            stack.append(ch)
+        elif ch in pairs:
+            if not stack:
+                return f'unbalanced {pairs[ch]}{ch} brackets'
+            if stack.pop() != pairs[ch]:
+                return f'mismatched brackets (a {ch!r} closes a ' \
+                    f'{"(" if pairs[ch] == "[" else "["!r})'
+    if stack:
+        return f'unbalanced {stack[-1]}{")" if stack[-1] == "(" else "]"} ' \
+            'brackets'
+    return ''
 
 
 def _flatten(cfg: Any, prefix: str = '') -> Dict[str, Any]:
