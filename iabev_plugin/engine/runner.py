@@ -76,9 +76,10 @@ class CheckedRunner(Runner):
 
     @master_only
     def dump_config(self) -> None:
-        """mmengine's config dump into the work dir, except over the config
-        file itself (``iabev train work_dirs/x/x.py --work-dir work_dirs/x``
-        would replace the user's file by the merged dump)."""
+        """mmengine's config dump into the work dir, written atomically, and
+        never over the config file itself (``iabev train work_dirs/x/x.py
+        --work-dir work_dirs/x`` would replace the user's file by the merged
+        dump)."""
         from iabev_plugin.utils.io import resolved
         name = self.cfg.filename
         if name is not None and resolved(osp.join(
@@ -86,7 +87,13 @@ class CheckedRunner(Runner):
             self.logger.info(f'config {name} is in the work dir already; '
                              'not dumped over it')
             return
-        super().dump_config()
+        target = osp.join(self.work_dir, osp.basename(name) if name
+                          else f'{self.timestamp}.py')
+        if not target.endswith('.py'):      # a JSON / YAML config: mmengine's
+            return super().dump_config()
+        from iabev_plugin.utils.io import atomic_write
+        with atomic_write(target, encoding='utf-8') as f:  # never half a dump
+            f.write(self.cfg.pretty_text)
 
     def load_checkpoint(self,
                         filename: str,

@@ -309,3 +309,37 @@ def test_too_many_boxes_names_the_sample_token(synthetic_infos, tmp_path,
     assert f'sample {tokens[-1]}: 501 predicted boxes' in line, line
     assert 'at most 500' in line
     assert not (tmp_path / 'metrics').exists()
+
+
+def test_the_config_in_its_work_dir_is_not_dumped_over(tmp_path):
+    """``iabev train work_dirs/x/x.py --work-dir work_dirs/x``: mmengine
+    dumped the merged config over the user's file."""
+    from mmengine.config import Config
+
+    from iabev_plugin.engine.runner import CheckedRunner
+
+    class Logger:
+        lines = []
+
+        def info(self, text):
+            self.lines.append(text)
+    config = tmp_path / 'x.py'
+    config.write_text("_base_ = []\nmodel = dict(type='M')  # the user's\n")
+    before = config.read_bytes()
+    runner = CheckedRunner.__new__(CheckedRunner)   # no model is built
+    runner.cfg = Config.fromfile(str(config))
+    runner._work_dir = str(tmp_path)
+    runner._logger = Logger()
+    CheckedRunner.logger = property(lambda self: self._logger)
+    try:
+        runner.dump_config()
+        assert config.read_bytes() == before
+        assert 'not dumped over it' in Logger.lines[-1]
+        runner._work_dir = str(tmp_path / 'other')
+        os.makedirs(runner._work_dir)
+        runner.dump_config()
+        dumped = (tmp_path / 'other' / 'x.py').read_text()
+        assert "type='M'" in dumped and '_base_' not in dumped
+        assert os.listdir(runner._work_dir) == ['x.py']   # no temporary
+    finally:
+        del CheckedRunner.logger
