@@ -343,3 +343,29 @@ def test_the_config_in_its_work_dir_is_not_dumped_over(tmp_path):
         assert os.listdir(runner._work_dir) == ['x.py']   # no temporary
     finally:
         del CheckedRunner.logger
+
+
+def test_resume_or_force_take_a_work_dir_of_another_run(tmp_path):
+    from mmengine.config import Config
+
+    from iabev_plugin.engine.work_dir import (RUN_RECORD, claim_work_dir,
+                                              config_digest, read_run_record)
+    work = tmp_path / 'work'
+    cfg = Config(dict(model=dict(type='IABEV'), work_dir=str(work)))
+    claim_work_dir(cfg, 'a.py')                       # an empty work dir
+    assert read_run_record(work) == {'config': 'a.py',
+                                     'digest': config_digest(cfg)}
+    (work / 'iter_1.pth').write_bytes(b'x')
+    claim_work_dir(cfg, 'a.py')                       # the same config again
+    other = Config(dict(model=dict(type='BEVDepth'), work_dir=str(work)))
+    with pytest.raises(ValueError, match='of a run of another config '
+                       r'\(a\.py'):
+        claim_work_dir(other, 'b.py')
+    assert read_run_record(work)['config'] == 'a.py'
+    claim_work_dir(other, 'b.py', resume=True)
+    assert read_run_record(work)['config'] == 'b.py'
+    claim_work_dir(cfg, 'a.py', force=True)
+    assert read_run_record(work)['digest'] == config_digest(cfg)
+    assert sorted(p.name for p in work.iterdir()) == ['iabev_run.json',
+                                                      'iter_1.pth']
+    assert RUN_RECORD == 'iabev_run.json'
