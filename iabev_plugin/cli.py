@@ -176,7 +176,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     2 bad input or a bad command line; 128 + N stopped by signal N (130
     SIGINT, 143 SIGTERM).
     """
-    from iabev_plugin.utils.signals import Interrupted, signals_as_interrupt
+    from iabev_plugin.utils.signals import (Interrupted, interruption_of,
+                                            signals_as_interrupt)
     prog = ' '.join(filter(None, ('iabev', _command_name(argv))))
     pipe = None
     try:
@@ -196,44 +197,56 @@ def main(argv: Optional[List[str]] = None) -> int:
         with contextlib.suppress(BrokenPipeError):
             sys.stdout.flush()
         return err.code if isinstance(err.code, int) else 0
-    except KeyboardInterrupt as err:
-        name = err.signal_name if isinstance(err, Interrupted) else 'SIGINT'
+    except BaseException as err:  # noqa: B036 (sorted out right here)
+        interrupt = interruption_of(err)
+        if interrupt is None or isinstance(err, GeneratorExit):
+            code = _report(err, prog, show_traceback)
+            if code is None:
+                raise
+            return code
+        if show_traceback and not isinstance(err, KeyboardInterrupt):
+            raise
+        # also when a library turned the interrupt into another error
+        name = interrupt.signal_name if isinstance(interrupt, Interrupted) \
+            else 'SIGINT'
         print(f'{prog}: interrupted by {name}; partial output removed',
               file=sys.stderr)
-        return err.exit_code if isinstance(err, Interrupted) else 130
-    except UsageError as err:
-        if show_traceback:
-            raise
-        print(f'{err.prog}: error: {err} (see {err.prog} --help)',
-              file=sys.stderr)
-        return 2
-    except ImportError as err:
-        if show_traceback:
-            raise
-        # a missing optional dependency (onnx, the nuscenes-devkit, ...) or
-        # a broken install: name the module, not a traceback
-        print(f'{prog}: error: cannot import {err.name or "a module"}: {err} '
-              '(is the package and its extra installed?)', file=sys.stderr)
-        return 2
-    except BAD_INPUT_ERRORS as err:
-        if show_traceback:
-            raise
-        # Bad input: one clear line, no traceback (the message names the
-        # file / key and what was expected).
-        print(f'{prog}: error: {error_message(err)}', file=sys.stderr)
-        return 2
-    except Exception as err:       # a bug: still one line unless asked
-        if show_traceback:
-            raise
-        print(f'{prog}: internal error: {type(err).__name__}: '
-              f'{error_message(err)} ({TRACEBACK_ENV}=1 shows the traceback)',
-              file=sys.stderr)
-        return 1
+        return interrupt.exit_code if isinstance(interrupt, Interrupted) \
+            else 130
     finally:
         if pipe is not None:
             with contextlib.suppress(BrokenPipeError):
                 pipe.flush()
             sys.stdout = pipe._stream
+
+
+def _report(err: BaseException, prog: str, show_traceback: bool
+            ) -> Optional[int]:
+    """Print the one line of an error that is not an interruption and give
+    the exit code; None: let it propagate (the traceback was asked for, or
+    it is no ``Exception``)."""
+    if show_traceback or not isinstance(err, Exception):
+        return None
+    if isinstance(err, UsageError):
+        print(f'{err.prog}: error: {err} (see {err.prog} --help)',
+              file=sys.stderr)
+        return 2
+    if isinstance(err, ImportError):
+        # a missing optional dependency (onnx, the nuscenes-devkit, ...) or
+        # a broken install: name the module, not a traceback
+        print(f'{prog}: error: cannot import {err.name or "a module"}: {err} '
+              '(is the package and its extra installed?)', file=sys.stderr)
+        return 2
+    if isinstance(err, BAD_INPUT_ERRORS):
+        # Bad input: one clear line, no traceback (the message names the
+        # file / key and what was expected).
+        print(f'{prog}: error: {error_message(err)}', file=sys.stderr)
+        return 2
+    # a bug: still one line unless asked
+    print(f'{prog}: internal error: {type(err).__name__}: '
+          f'{error_message(err)} ({TRACEBACK_ENV}=1 shows the traceback)',
+          file=sys.stderr)
+    return 1
 
 
 if __name__ == '__main__':

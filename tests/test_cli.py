@@ -169,3 +169,28 @@ def test_a_closed_output_pipe_is_not_an_error(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stderr.strip().splitlines() == ['exit 0']   # no logging errors
     assert (tmp_path / 'w' / 'synthetic_world.json').is_file()
+
+
+def test_an_interrupt_that_a_library_turned_into_another_error(monkeypatch,
+                                                              capsys,
+                                                              tmp_path):
+    """mmengine's ``Config.pretty_text`` catches everything raised while yapf
+    formats the config (a SIGTERM during a checkpoint's meta) and raises a
+    ``SyntaxError`` holding the whole config: still exit 143, one line."""
+    import signal
+
+    import iabev_plugin.commands.convert_instances as ci
+    from iabev_plugin.utils.signals import Interrupted
+
+    def formats(args):
+        try:
+            raise Interrupted(signal.SIGTERM)
+        except:  # noqa: E722  (as mmengine does)
+            raise SyntaxError('Failed to format the config file, please '
+                              'check the syntax of: \n' + 'x = 1\n' * 1000)
+    monkeypatch.setattr(ci, 'run', formats)
+    assert main(['convert-instances', 'r.json', '--images', 'i.json',
+                 '--out', str(tmp_path / 'o.json')]) == 143
+    assert capsys.readouterr().err.strip().splitlines() == [
+        'iabev convert-instances: interrupted by SIGTERM; partial output '
+        'removed']

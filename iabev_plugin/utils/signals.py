@@ -17,6 +17,13 @@ from typing import Iterator, Sequence
 
 HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
+# The signals :func:`signals_as_interrupt` turned into :class:`Interrupted`
+# (in order): a library that catches the exception and raises another one
+# (mmengine's ``Config.pretty_text`` turns anything raised while yapf
+# formats the config into a ``SyntaxError`` holding the whole config) does
+# not hide that the command was stopped.
+RECEIVED: list = []
+
 
 class Interrupted(KeyboardInterrupt):
     """A command was stopped by a signal (``signum``)."""
@@ -52,8 +59,10 @@ def signals_as_interrupt(signums: Sequence[int] = HANDLED_SIGNALS
     def handler(signum, frame):
         for s in signums:
             signal.signal(s, signal.SIG_IGN)
+        RECEIVED.append(int(signum))
         raise Interrupted(signum)
 
+    RECEIVED.clear()
     for s in signums:
         signal.signal(s, handler)
     try:
@@ -61,3 +70,18 @@ def signals_as_interrupt(signums: Sequence[int] = HANDLED_SIGNALS
     finally:
         for s, old in previous.items():
             signal.signal(s, old)
+
+
+def interruption_of(err: BaseException):
+    """The :class:`Interrupted` / ``KeyboardInterrupt`` behind ``err``: err
+    itself, one in its ``__cause__`` / ``__context__`` chain, or else the
+    signal the handler received while the command ran; None if none."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        if isinstance(err, KeyboardInterrupt):
+            return err
+        seen.add(id(err))
+        err = err.__cause__ or err.__context__
+    if RECEIVED:
+        return Interrupted(RECEIVED[0])
+    return None

@@ -10,9 +10,13 @@ B. ``--resume`` of A to two iterations, SIGTERM while ``iter_2.pth`` is
 C. a fresh run, SIGINT at the same place;
 D. ``--resume`` of A with the file size limited (``RLIMIT_FSIZE``) below
    the checkpoint's size: the write of ``iter_2.pth`` fails half-way, as on
-   a full disk.
+   a full disk;
+E. ``--resume`` of A, SIGTERM while mmengine formats the config for the
+   checkpoint's meta (yapf, seconds on these cores): mmengine's bare
+   ``except`` turns the interrupt into a ``SyntaxError`` holding the whole
+   config (the issue's "1,000 lines, exit 1").
 
-Afterwards: exit codes 143 / 130 / 2, one line on stderr each, A's files
+Afterwards: exit codes 143 / 130 / 2 / 143, one line on stderr each, A's files
 byte for byte unchanged, no checkpoint under a final name that is not
 complete, and no temporary file left.  (mmengine 0.10.7 writes in place: D
 left a truncated ``iter_2.pth``.)
@@ -41,11 +45,22 @@ _SCRIPT = r'''
 import json, os, resource, signal, sys, time
 import mmengine.config.config as mm_config
 import torch
-mm_config.FormatCode = lambda text, **kw: (text, False)   # yapf: seconds
 torch.set_num_threads(1)
 from iabev_plugin.cli import main
 
-job = {'signal': None}
+job = {'signal': None, 'format_signal': None}
+
+def format_code(text, **kwargs):
+    """yapf takes seconds here: the identity, which for job E sends the
+    signal while formatting for a checkpoint."""
+    frame = sys._getframe(1)
+    while frame is not None and frame.f_code.co_name != 'save_checkpoint':
+        frame = frame.f_back
+    if frame is not None and job['format_signal'] is not None:
+        os.kill(os.getpid(), job['format_signal'])
+        time.sleep(0.5)
+    return text, False
+mm_config.FormatCode = format_code
 real_save = torch.save
 
 class Bomb:
@@ -62,9 +77,11 @@ def save(obj, f, *args, **kwargs):
 torch.save = save
 
 codes = []
-for sig, fsize, argv in json.loads(sys.argv[1]):
+for sig, where, fsize, argv in json.loads(sys.argv[1]):
     time.sleep(1.1)      # mmengine names a run by its start second
-    job['signal'] = getattr(signal, sig) if sig else None
+    sig = getattr(signal, sig) if sig else None
+    job['signal'] = sig if where == 'save' else None
+    job['format_signal'] = sig if where == 'format' else None
     soft, hard = resource.getrlimit(resource.RLIMIT_FSIZE)
     if fsize:
         signal.signal(signal.SIGXFSZ, signal.SIG_IGN)   # EFBIG, not death
@@ -99,10 +116,11 @@ def runs(synthetic_infos, tmp_path_factory):
     def train(work_dir, iters, *extra):
         return ['train', TINY_CONFIG, '--work-dir', str(work_dir),
                 '--cfg-options', f'train_cfg.max_iters={iters}', *extra]
-    jobs = [[None, 0, train(resumed, 1)],
-            ['SIGTERM', 0, train(resumed, 2, '--resume')],
-            ['SIGINT', 0, train(fresh, 2)],
-            [None, FILE_SIZE_LIMIT, train(resumed, 2, '--resume')]]
+    jobs = [[None, None, 0, train(resumed, 1)],
+            ['SIGTERM', 'save', 0, train(resumed, 2, '--resume')],
+            ['SIGINT', 'save', 0, train(fresh, 2)],
+            [None, None, FILE_SIZE_LIMIT, train(resumed, 2, '--resume')],
+            ['SIGTERM', 'format', 0, train(resumed, 2, '--resume')]]
     env = dict(os.environ, PYTHONPATH=str(PACKAGE_ROOT), OMP_NUM_THREADS='1',
                IABEV_CPU_THREADS='1',
                IABEV_TINY_DATA_ROOT=f"{synthetic_infos['root']}/",
@@ -131,9 +149,11 @@ def test_interrupt_and_full_disk_during_a_checkpoint_write(runs):
     proc = runs['proc']
     assert proc.returncode == 0, proc.stderr[-3000:]
     codes = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert codes == [128 + signal.SIGTERM, 128 + signal.SIGINT, 2]
+    assert codes == [128 + signal.SIGTERM, 128 + signal.SIGINT, 2,
+                     128 + signal.SIGTERM]
     assert 'Traceback' not in proc.stderr
-    term, intr, disk = _job_errors(proc.stderr)
+    term, intr, disk, term_format = _job_errors(proc.stderr)
+    assert term_format == term
     assert term == ['iabev train: interrupted by SIGTERM; partial output '
                     'removed']
     assert intr == ['iabev train: interrupted by SIGINT; partial output '
@@ -145,7 +165,7 @@ def test_interrupt_and_full_disk_during_a_checkpoint_write(runs):
 def test_nothing_partial_is_left_and_the_earlier_run_is_unchanged(runs):
     after_a = runs['after_a']
     assert {'iter_1.pth', 'last_checkpoint'} <= set(after_a)
-    # B and D did not complete iteration 2's checkpoint: A's files are as
+    # B, D and E did not complete iteration 2's checkpoint: A's files are as
     # they were (last_checkpoint still names iter_1.pth), nothing else
     assert _top_files(runs['resumed']) == after_a
     assert (runs['resumed'] / 'last_checkpoint').read_text().endswith(
