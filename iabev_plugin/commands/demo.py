@@ -52,11 +52,10 @@ def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     from iabev_plugin.apis import run_demo
     from iabev_plugin.utils.io import check_outputs_apart
+    # the runs' folders must not go into a world (nor a world into them)
     check_outputs_apart({'--work-dir': args.work_dir},
                         {'--data-root': args.data_root,
-                         '--pretrain-data-root': args.pretrain_data_root,
-                         '--config': args.config,
-                         '--baseline-config': args.baseline_config})
+                         '--pretrain-data-root': args.pretrain_data_root})
     run_demo(work_dir=args.work_dir, data_root=args.data_root,
              config=args.config, cfg_options=args.cfg_options,
              num_scenes=args.scenes, samples_per_scene=args.samples_per_scene,
