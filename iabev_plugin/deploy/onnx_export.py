@@ -407,13 +407,15 @@ def _check_out_dir(out: Path) -> None:
 def _replace_dir(tmp: Path, out: Path) -> None:
     """Rename ``tmp`` to ``out``; an existing ``out`` (a previous export) is
     moved aside first and removed after the rename."""
+    from iabev_plugin.utils.signals import deferred_signals
     old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-',
-                                    dir=out.parent))
-        os.rmdir(old)
-        os.replace(out, old)
-    os.replace(tmp, out)
+    with deferred_signals():     # an interrupt between them: neither export
+        if out.exists():
+            old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-',
+                                        dir=out.parent))
+            os.rmdir(old)
+            os.replace(out, old)
+        os.replace(tmp, out)
     if old is not None:
         shutil.rmtree(old, ignore_errors=True)
 

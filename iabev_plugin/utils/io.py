@@ -169,8 +169,10 @@ def atomic_paths(paths: Sequence[PathLike]) -> Iterator[List[Path]]:
         for tmp in tmps:
             if tmp.is_file():
                 fsync_file(tmp)
-        for tmp, path in zip(tmps, paths):
-            os.replace(tmp, path)
+        from iabev_plugin.utils.signals import deferred_signals
+        with deferred_signals():     # all renamed, or none
+            for tmp, path in zip(tmps, paths):
+                os.replace(tmp, path)
         for folder in {p.parent for p in paths}:
             _fsync_dir(folder)
     finally:

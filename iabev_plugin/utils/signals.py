@@ -85,3 +85,23 @@ def interruption_of(err: BaseException):
     if RECEIVED:
         return Interrupted(RECEIVED[0])
     return None
+
+
+@contextlib.contextmanager
+def deferred_signals(signums: Sequence[int] = HANDLED_SIGNALS
+                     ) -> Iterator[None]:
+    """Hold ``signums`` back while a few renames that belong together run
+    (move the old output aside, the new one into place): an interrupt
+    between them would leave neither.  A signal that arrives meanwhile is
+    delivered, and handled, once the block ends.  Where the platform cannot
+    block signals (or outside the main thread) this does nothing."""
+    block = getattr(signal, 'pthread_sigmask', None)
+    if block is None or threading.current_thread() is not \
+            threading.main_thread():
+        yield
+        return
+    previous = block(signal.SIG_BLOCK, set(signums))
+    try:
+        yield
+    finally:
+        block(signal.SIG_SETMASK, previous)

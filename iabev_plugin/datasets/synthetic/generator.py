@@ -803,13 +803,19 @@ def check_replaceable_world(out: Path) -> None:
 
 
 def _swap_into_place(tmp: Path, out: Path) -> None:
-    if out.exists():
-        if out.is_dir() and not any(out.iterdir()):
-            out.rmdir()
-        else:
-            trash = out.parent / f'.{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}'
-            os.replace(out, trash)
-            os.replace(tmp, out)
-            shutil.rmtree(trash, ignore_errors=True)
-            return
-    os.replace(tmp, out)
+    """Rename the new world ``tmp`` to ``out``; an old world there is moved
+    aside first and deleted after.  An interrupt between the two renames
+    would leave neither: signals wait for them."""
+    from ...utils.signals import deferred_signals
+    trash = None
+    with deferred_signals():
+        if out.exists():
+            if out.is_dir() and not any(out.iterdir()):
+                out.rmdir()
+            else:
+                trash = out.parent / \
+                    f'.{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}'
+                os.replace(out, trash)
+        os.replace(tmp, out)
+    if trash is not None:
+        shutil.rmtree(trash, ignore_errors=True)
