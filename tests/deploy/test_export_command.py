@@ -3,6 +3,7 @@ parity record, onnxruntime on other batch sizes and without objects, and
 bad input refused with nothing left in --out."""
 import copy
 import json
+import os
 
 import numpy as np
 import pytest
@@ -43,6 +44,11 @@ def test_export_writes_model_and_parity(exports, name):
     assert sorted(p.name for p in folder.iterdir()) == ['model.onnx',
                                                         'parity.json']
     assert not [p for p in folder.parent.iterdir() if p.name.startswith('.')]
+    # the umask's modes, not mkdtemp's 0700 (issue 22 item 7)
+    umask = os.umask(0o022)
+    os.umask(umask)
+    assert folder.stat().st_mode & 0o777 == 0o777 & ~umask
+    assert (folder / 'parity.json').stat().st_mode & 0o777 == 0o666 & ~umask
     record = json.loads((folder / 'parity.json').read_text())
     assert record['model'] == ('IABEV' if name == 'iabev' else 'BEVDepth')
     assert record['samples'] == NUM_SAMPLES == len(record['sample_tokens'])
