@@ -1,7 +1,14 @@
-"""The CLI's one-line errors (iabev_plugin.cli)."""
+"""The CLI's one-line errors (iabev_plugin.cli): one boundary for argument
+parsing, imports, closed pipes, interrupts and unexpected errors."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import pytest
 
-from iabev_plugin.cli import error_message, main
+import iabev_plugin
+from iabev_plugin.cli import error_message, main, traceback_requested
 
 
 def test_error_message_is_one_line():
@@ -32,14 +39,6 @@ def test_traceback_on_request(tmp_path, monkeypatch, capsys):
 
 
 # ------------------------------------------------------- the error boundary
-import os  # noqa: E402
-import subprocess  # noqa: E402
-import sys  # noqa: E402
-from pathlib import Path  # noqa: E402
-
-import iabev_plugin  # noqa: E402
-from iabev_plugin.cli import traceback_requested  # noqa: E402
-
 PACKAGE_ROOT = Path(iabev_plugin.__file__).resolve().parents[1]
 
 
