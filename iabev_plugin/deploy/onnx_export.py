@@ -409,15 +409,19 @@ def _replace_dir(tmp: Path, out: Path) -> None:
     moved aside first and removed after the rename."""
     from iabev_plugin.utils.signals import deferred_signals
     old = None
-    with deferred_signals():     # an interrupt between them: neither export
-        if out.exists():
-            old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-',
-                                        dir=out.parent))
-            os.rmdir(old)
-            os.replace(out, old)
-        os.replace(tmp, out)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    try:
+        # an interrupt between the renames would leave neither export: it
+        # is raised after both
+        with deferred_signals():
+            if out.exists():
+                old = Path(tempfile.mkdtemp(prefix=f'.{out.name}.old-',
+                                            dir=out.parent))
+                os.rmdir(old)
+                os.replace(out, old)
+            os.replace(tmp, out)
+    finally:
+        if old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def export_model(config: str, checkpoint: str, out_dir: str,

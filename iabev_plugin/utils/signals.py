@@ -23,6 +23,10 @@ HANDLED_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 # formats the config into a ``SyntaxError`` holding the whole config) does
 # not hide that the command was stopped.
 RECEIVED: list = []
+# Depth of :func:`deferred_signals` blocks, and the signal that arrived in
+# one (raised when the outermost ends).
+_DEFERRING = [0]
+_PENDING: list = []
 
 
 class Interrupted(KeyboardInterrupt):
@@ -60,9 +64,13 @@ def signals_as_interrupt(signums: Sequence[int] = HANDLED_SIGNALS
         for s in signums:
             signal.signal(s, signal.SIG_IGN)
         RECEIVED.append(int(signum))
+        if _DEFERRING[0]:
+            _PENDING.append(int(signum))
+            return
         raise Interrupted(signum)
 
     RECEIVED.clear()
+    _PENDING.clear()
     for s in signums:
         signal.signal(s, handler)
     try:
@@ -88,20 +96,18 @@ def interruption_of(err: BaseException):
 
 
 @contextlib.contextmanager
-def deferred_signals(signums: Sequence[int] = HANDLED_SIGNALS
-                     ) -> Iterator[None]:
-    """Hold ``signums`` back while a few renames that belong together run
+def deferred_signals() -> Iterator[None]:
+    """Hold the interrupt back while a few renames that belong together run
     (move the old output aside, the new one into place): an interrupt
     between them would leave neither.  A signal that arrives meanwhile is
-    delivered, and handled, once the block ends.  Where the platform cannot
-    block signals (or outside the main thread) this does nothing."""
-    block = getattr(signal, 'pthread_sigmask', None)
-    if block is None or threading.current_thread() is not \
-            threading.main_thread():
-        yield
-        return
-    previous = block(signal.SIG_BLOCK, set(signums))
+    recorded by the handler of :func:`signals_as_interrupt` and raised as
+    :class:`Interrupted` when the block ends.  (Done in Python, not with
+    ``pthread_sigmask``: that blocks a signal for one thread only, and the
+    kernel hands it to another - torch's, a progress bar's.)"""
+    _DEFERRING[0] += 1
     try:
         yield
     finally:
-        block(signal.SIG_SETMASK, previous)
+        _DEFERRING[0] -= 1
+    if not _DEFERRING[0] and _PENDING:
+        raise Interrupted(_PENDING.pop(0))

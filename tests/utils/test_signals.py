@@ -40,3 +40,29 @@ def test_interruption_of_looks_through_other_errors():
     assert interruption_of(ValueError('x')).signum == signal.SIGINT
     signals.RECEIVED.clear()
     assert interruption_of(ValueError('x')) is None
+
+
+def test_an_interrupt_during_the_world_swap_leaves_the_new_world(tmp_path,
+                                                                 monkeypatch):
+    """SIGTERM between moving the old world aside and renaming the new one
+    into place: the new world is in place, the old one is gone, nothing
+    hidden is left (before, the interrupt left neither)."""
+    from iabev_plugin.datasets.synthetic import generator as gen
+    old, new = tmp_path / 'world', tmp_path / '.world.tmp-1-abcdef12'
+    for folder, text in ((old, 'old'), (new, 'new')):
+        folder.mkdir()
+        (folder / 'f').write_text(text)
+    real_replace, calls = os.replace, []
+
+    def replace(src, dst):
+        calls.append(dst)
+        real_replace(src, dst)
+        if len(calls) == 1:       # the old world moved aside
+            os.kill(os.getpid(), signal.SIGTERM)
+    monkeypatch.setattr(gen.os, 'replace', replace)
+    with pytest.raises(Interrupted):
+        with signals_as_interrupt():
+            gen._swap_into_place(new, old)
+    assert len(calls) == 2
+    assert [p.name for p in tmp_path.iterdir()] == ['world']
+    assert (old / 'f').read_text() == 'new'

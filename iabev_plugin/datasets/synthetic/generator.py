@@ -808,14 +808,16 @@ def _swap_into_place(tmp: Path, out: Path) -> None:
     would leave neither: signals wait for them."""
     from ...utils.signals import deferred_signals
     trash = None
-    with deferred_signals():
-        if out.exists():
-            if out.is_dir() and not any(out.iterdir()):
-                out.rmdir()
-            else:
-                trash = out.parent / \
-                    f'.{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}'
-                os.replace(out, trash)
-        os.replace(tmp, out)
-    if trash is not None:
-        shutil.rmtree(trash, ignore_errors=True)
+    try:
+        with deferred_signals():     # an interrupt is raised after both
+            if out.exists():
+                if out.is_dir() and not any(out.iterdir()):
+                    out.rmdir()
+                else:
+                    trash = out.parent / \
+                        f'.{out.name}.old-{os.getpid()}-{uuid.uuid4().hex[:8]}'
+                    os.replace(out, trash)
+            os.replace(tmp, out)
+    finally:
+        if trash is not None:
+            shutil.rmtree(trash, ignore_errors=True)
