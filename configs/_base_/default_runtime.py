@@ -2,21 +2,21 @@ default_scope = 'iabev'
 custom_imports = dict(imports=['iabev_plugin'], allow_failed_imports=False)
 
 default_hooks = dict(
-    timer=dict(type='IterTimerHook'),
-    logger=dict(type='LoggerHook', interval=50),
-    param_scheduler=dict(type='ParamSchedulerHook'),
-    checkpoint=dict(type='CheckpointHook', interval=1, max_keep_ckpts=3),
-    sampler_seed=dict(type='DistSamplerSeedHook'),
+    timer=dict(type='mmengine.IterTimerHook'),
+    logger=dict(type='mmengine.LoggerHook', interval=50),
+    param_scheduler=dict(type='mmengine.ParamSchedulerHook'),
+    checkpoint=dict(type='mmengine.CheckpointHook', interval=1, max_keep_ckpts=3),
+    sampler_seed=dict(type='mmengine.DistSamplerSeedHook'),
 )
 # Dropout etc. draw per-iteration seeds, so `--resume` reproduces a run.
-custom_hooks = [dict(type='IterationSeedHook'),
+custom_hooks = [dict(type='iabev.IterationSeedHook'),
                 # a NaN / inf loss or gradient skips the step; more than
                 # max_skipped_steps such iterations stop the run
-                dict(type='NonFiniteGuardHook', max_skipped_steps=3)]
+                dict(type='iabev.NonFiniteGuardHook', max_skipped_steps=3)]
 env_cfg = dict(cudnn_benchmark=False,
                mp_cfg=dict(mp_start_method='fork', opencv_num_threads=0),
                dist_cfg=dict(backend='nccl'))
-log_processor = dict(type='LogProcessor', window_size=50, by_epoch=True)
+log_processor = dict(type='mmengine.LogProcessor', window_size=50, by_epoch=True)
 log_level = 'INFO'
 load_from = None
 resume = False

@@ -17,16 +17,16 @@ model = dict(
     # FileNotFoundError saying where to get it); from scratch:
     #   --cfg-options model.img_backbone.init_cfg=None
     img_backbone=dict(
-        _delete_=True, type='ConvNeXt', arch='base', out_indices=(0, 1, 2, 3),
+        _delete_=True, type='iabev.ConvNeXt', arch='base', out_indices=(0, 1, 2, 3),
         drop_path_rate=0.2,
-        init_cfg=dict(type='Pretrained',
+        init_cfg=dict(type='mmengine.Pretrained',
                       checkpoint='checkpoints/convnext_base-6075fbad.pth')),
     img_neck=dict(in_channels=[128, 256, 512, 1024]),
     depth_net=dict(use_dcn=True, dcn_groups=4),
     bbox_head=dict(train_cfg=dict(code_weights=[1.0] * 10)),
 )
 # fp16 AMP; weight decay 1e-3 at high resolution; lr 2e-4 per 64 samples.
-optim_wrapper = dict(type='AmpOptimWrapper', dtype='float16',
+optim_wrapper = dict(type='mmengine.AmpOptimWrapper', dtype='float16',
                      optimizer=dict(weight_decay=1e-3))
 auto_scale_lr = dict(enable=True, base_batch_size=64)
 
@@ -35,12 +35,12 @@ train_dataloader = dict(
     dataset=dict(_delete_=True, type='iabev.CBGSDataset', seed=0,
                  dataset={{_base_.train_dataloader.dataset}}))
 param_scheduler = [
-    dict(type='MultiStepLR', by_epoch=True, milestones=[16, 19], gamma=0.1),
+    dict(type='mmengine.MultiStepLR', by_epoch=True, milestones=[16, 19], gamma=0.1),
 ]
 train_cfg = dict(max_epochs=20, val_interval=20)
 custom_hooks = [
-    dict(type='IterationSeedHook'),
+    dict(type='iabev.IterationSeedHook'),
     # averaged = 0.999 averaged + 0.001 model, every iteration, BN buffers too
-    dict(type='EMAHook', ema_type='ExponentialMovingAverage', momentum=0.001,
+    dict(type='mmengine.EMAHook', ema_type='mmengine.ExponentialMovingAverage', momentum=0.001,
          update_buffers=True),
 ]

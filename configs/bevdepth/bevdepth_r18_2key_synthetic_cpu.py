@@ -36,17 +36,17 @@ test_pipeline = [dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D' else t
 # per iteration).
 train_dataloader = dict(
     batch_size=2, num_workers=0, persistent_workers=False,
-    sampler=dict(_delete_=True, type='InfiniteSampler', shuffle=True),
+    sampler=dict(_delete_=True, type='mmengine.InfiniteSampler', shuffle=True),
     dataset=dict(data_root=data_root, pipeline=train_pipeline))
 val_dataloader = dict(
     batch_size=2, num_workers=1, persistent_workers=True,
     dataset=dict(data_root=data_root, pipeline=test_pipeline))
 test_dataloader = val_dataloader
 val_evaluator = [
-    dict(type='iabev.NuScenesDetectionMetric',
+    dict(type='iabev.NuScenesDetectionMetric', _scope_='iabev',
          ann_file=data_root + 'nuscenes_infos_val.pkl', data_root=data_root,
          classes={{_base_.class_names}}),
-    dict(type='iabev.DepthMetric', constant_baseline=True),
+    dict(type='iabev.DepthMetric', _scope_='iabev', constant_baseline=True),
 ]
 test_evaluator = val_evaluator
 
@@ -79,14 +79,14 @@ max_iters = 1600
 # the depth losses stay float32), float32 on CPUs that would emulate bfloat16
 # (10x slower there).
 # The fused AdamW kernel: about 2.5x faster than the per-parameter loop on CPU.
-optim_wrapper = dict(type='AutocastOptimWrapper', dtype='auto',
+optim_wrapper = dict(type='iabev.AutocastOptimWrapper', dtype='auto',
                      optimizer=dict(lr=2e-3, weight_decay=1e-4, fused=True))
 param_scheduler = [
-    dict(type='LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),
-    dict(type='CosineAnnealingLR', by_epoch=False, begin=50, end=max_iters,
+    dict(type='mmengine.LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),
+    dict(type='mmengine.CosineAnnealingLR', by_epoch=False, begin=50, end=max_iters,
          eta_min=1e-5),
 ]
-train_cfg = dict(_delete_=True, type='IterBasedTrainLoop', max_iters=max_iters,
+train_cfg = dict(_delete_=True, type='mmengine.IterBasedTrainLoop', max_iters=max_iters,
                  val_interval=max_iters)
 default_hooks = dict(logger=dict(interval=20),
                      checkpoint=dict(by_epoch=False, interval=max_iters))

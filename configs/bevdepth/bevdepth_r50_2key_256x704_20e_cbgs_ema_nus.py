@@ -10,12 +10,12 @@ train_dataloader = dict(dataset=dict(
     _delete_=True, type='iabev.CBGSDataset', seed=0,
     dataset={{_base_.train_dataloader.dataset}}))
 param_scheduler = [
-    dict(type='MultiStepLR', by_epoch=True, milestones=[16, 19], gamma=0.1),
+    dict(type='mmengine.MultiStepLR', by_epoch=True, milestones=[16, 19], gamma=0.1),
 ]
 train_cfg = dict(max_epochs=20, val_interval=20)
 custom_hooks = [
-    dict(type='IterationSeedHook'),
+    dict(type='iabev.IterationSeedHook'),
     # averaged = 0.999 averaged + 0.001 model, every iteration, BN buffers too
-    dict(type='EMAHook', ema_type='ExponentialMovingAverage', momentum=0.001,
+    dict(type='mmengine.EMAHook', ema_type='mmengine.ExponentialMovingAverage', momentum=0.001,
          update_buffers=True),
 ]

@@ -19,7 +19,7 @@ model = dict(
     # Training from scratch is an explicit choice:
     #   --cfg-options model.img_backbone.init_cfg=None
     img_backbone=dict(init_cfg=dict(
-        _delete_=True, type='Pretrained',
+        _delete_=True, type='mmengine.Pretrained',
         checkpoint='checkpoints/resnet50-0676ba61.pth')),
     # BEVDepth's DepthNet: deformable 3x3 conv (groups 4) after the ASPP
     depth_net=dict(use_dcn=True, dcn_groups=4),
@@ -28,5 +28,5 @@ model = dict(
 )
 # fp16 AMP (BEVDepth: precision=16); lr 2e-4 is for a total batch of 64 and
 # scales linearly with the real one (world size x batch_size).
-optim_wrapper = dict(type='AmpOptimWrapper', dtype='float16')
+optim_wrapper = dict(type='mmengine.AmpOptimWrapper', dtype='float16')
 auto_scale_lr = dict(enable=True, base_batch_size=64)

@@ -22,16 +22,16 @@ model = __iabev['iabev_model'](
     _base_, stereo_channels=stereo_channels,
     shared_depth_net=dict(**_base_.model.depth_net, use_dcn=True,
                           dcn_groups=4),
-    img_backbone=dict(_delete_=True, type='ConvNeXt', arch='base',
+    img_backbone=dict(_delete_=True, type='iabev.ConvNeXt', arch='base',
                       out_indices=(0, 1, 2, 3), drop_path_rate=0.2,
                       init_cfg=dict(
-                          type='Pretrained',
+                          type='mmengine.Pretrained',
                           checkpoint='checkpoints/convnext_base-6075fbad.pth')),
     img_neck=dict(in_channels=[128, 256, 512, 1024]),
     bbox_head=dict(train_cfg=dict(code_weights=[1.0] * 10)),
 )
 train_dataloader = dict(batch_size=4)
 # fp16 AMP; weight decay 1e-3 at high resolution; lr 2e-4 per 64 samples.
-optim_wrapper = dict(type='AmpOptimWrapper', dtype='float16',
+optim_wrapper = dict(type='mmengine.AmpOptimWrapper', dtype='float16',
                      optimizer=dict(weight_decay=1e-3))
 auto_scale_lr = dict(enable=True, base_batch_size=64)

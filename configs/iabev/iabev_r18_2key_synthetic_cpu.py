@@ -9,8 +9,8 @@ _base_ = ['../bevdepth/bevdepth_r18_2key_synthetic_cpu.py']
 # `make demo` stays under 15 minutes.
 max_iters = 1000
 param_scheduler = [
-    dict(type='LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),
-    dict(type='CosineAnnealingLR', by_epoch=False, begin=50, end=max_iters,
+    dict(type='mmengine.LinearLR', start_factor=0.1, by_epoch=False, begin=0, end=50),
+    dict(type='mmengine.CosineAnnealingLR', by_epoch=False, begin=50, end=max_iters,
          eta_min=1e-5),
 ]
 train_cfg = dict(max_iters=max_iters, val_interval=max_iters)

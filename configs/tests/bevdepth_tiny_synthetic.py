@@ -61,10 +61,10 @@ test_dataloader = dict(
                  ann_file=val_ann_file,
                  pipeline=test_pipeline))
 test_evaluator = [
-    dict(type='iabev.NuScenesDetectionMetric',
+    dict(type='iabev.NuScenesDetectionMetric', _scope_='iabev',
          ann_file=val_ann_file, data_root=data_root,
          classes=class_names),
-    dict(type='iabev.DepthMetric'),
+    dict(type='iabev.DepthMetric', _scope_='iabev'),
 ]
 # No validation while training (the loop would run it after the last
 # iteration); `iabev test` evaluates.
@@ -96,10 +96,10 @@ optim_wrapper = dict(optimizer=dict(lr=2e-3, weight_decay=1e-4))
 # Defined on the full 4 iterations, so that a run cut short by
 # `--cfg-options train_cfg.max_iters=2` and resumed follows the same schedule.
 param_scheduler = [
-    dict(type='LinearLR', start_factor=0.5, by_epoch=False,
+    dict(type='mmengine.LinearLR', start_factor=0.5, by_epoch=False,
          begin=0, end=max_iters),
 ]
-train_cfg = dict(type='IterBasedTrainLoop', max_iters=max_iters,
+train_cfg = dict(type='mmengine.IterBasedTrainLoop', max_iters=max_iters,
                  val_interval=max_iters)
 default_hooks = dict(logger=dict(interval=1),
                      checkpoint=dict(by_epoch=False, interval=max_iters))

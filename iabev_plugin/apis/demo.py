@@ -228,7 +228,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         if num_pictures else []
     summary = dict(
         config=config, data_root=data_root, work_dir=work_dir,
-        model=runner.cfg.model.type, max_iters=result['iters'],
+        model=_unscoped(runner.cfg.model.type), max_iters=result['iters'],
         seed=runner.cfg.get('randomness', {}).get('seed'),
         load_from=load_from, checkpoint=result['checkpoint'],
         precision=_precision_of(runner), cpu_threads=result['cpu_threads'],
@@ -242,6 +242,13 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
     return summary
 
 
+def _unscoped(obj_type: Any) -> Any:
+    """``'iabev.IABEV'`` -> ``'IABEV'`` (config types are scoped)."""
+    if not isinstance(obj_type, str):
+        return obj_type
+    return obj_type.rpartition('.')[2]
+
+
 def _cpu_precision(config: str, cfg_options: Optional[Dict[str, Any]]) -> str:
     """The training precision ``config`` gets on this CPU ('auto' chosen
     by the hardware): a warm start trained in bfloat16 is not reused where
@@ -251,7 +258,8 @@ def _cpu_precision(config: str, cfg_options: Optional[Dict[str, Any]]) -> str:
     wrapper = load_config(config, cfg_options, 'work_dir').get(
         'optim_wrapper', {})
     dtype = wrapper.get('dtype', 'float32') \
-        if wrapper.get('type') == 'AutocastOptimWrapper' else 'float32'
+        if _unscoped(wrapper.get('type')) == 'AutocastOptimWrapper' \
+        else 'float32'
     return select_precision('cpu', dtype).dtype
 
 

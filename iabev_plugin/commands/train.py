@@ -46,11 +46,11 @@ def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
     cuda = torch.cuda.is_available() if cuda is None else cuda
     wrapper = cfg.optim_wrapper
     if cuda:
-        wrapper.type = 'AmpOptimWrapper'
+        wrapper.type = 'mmengine.AmpOptimWrapper'
         for key in ('enabled', 'device_type'):   # AutocastOptimWrapper's own
             wrapper.pop(key, None)
     else:
-        wrapper.type = 'AutocastOptimWrapper'
+        wrapper.type = 'iabev.AutocastOptimWrapper'
         wrapper.dtype = 'auto'
 
 

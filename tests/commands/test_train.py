@@ -253,10 +253,10 @@ def test_amp_flag_picks_the_wrapper_the_device_supports():
                                    enabled=True, optimizer=dict(type='AdamW')))
     cpu = Config(base)
     apply_amp(cpu, cuda=False)
-    assert cpu.optim_wrapper.type == 'AutocastOptimWrapper'
+    assert cpu.optim_wrapper.type == 'iabev.AutocastOptimWrapper'
     assert cpu.optim_wrapper.dtype == 'auto'
     gpu = Config(base)
     apply_amp(gpu, cuda=True)
-    assert gpu.optim_wrapper.type == 'AmpOptimWrapper'
+    assert gpu.optim_wrapper.type == 'mmengine.AmpOptimWrapper'
     assert 'enabled' not in gpu.optim_wrapper
     assert gpu.optim_wrapper.optimizer.type == 'AdamW'

@@ -189,7 +189,7 @@ def test_the_config_tree_is_the_expected_one():
 def test_every_config_parses(rel):
     cfg = _load(rel)
     train_cfg = cfg.get('train_cfg') or {}
-    if train_cfg.get('type') == 'IterBasedTrainLoop' and \
+    if train_cfg.get('type') == 'iabev.IterBasedTrainLoop' and \
             cfg.get('train_dataloader'):
         # mmengine 0.10's iteration loop restarts a DefaultSampler's
         # dataloader at every epoch end and sleeps 2 s there
@@ -197,9 +197,9 @@ def test_every_config_parses(rel):
             'InfiniteSampler', rel
     if rel.startswith('_base_/') and 'model' not in cfg:
         return   # a dataset / schedule / runtime fragment: parsed is enough
-    assert cfg.model.type in ('BEVDepth', 'IABEV'), rel
-    if cfg.model.type == 'IABEV':
-        assert cfg.model.depth_net.type == 'StructuralPriorsDepthNet'
+    assert cfg.model.type in ('iabev.BEVDepth', 'iabev.IABEV'), rel
+    if cfg.model.type == 'iabev.IABEV':
+        assert cfg.model.depth_net.type == 'iabev.StructuralPriorsDepthNet'
         assert cfg.model.instance_parser.stride == \
             cfg.model.view_transformer.get('feat_stride', 16)
         if cfg.model.get('stereo') is not None:
@@ -256,7 +256,7 @@ def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
         cfg = _load(iabev_rel)
         assert cfg.train_cfg.max_iters == cfg.max_iters == \
             cfg.param_scheduler[-1].end == cfg.default_hooks.checkpoint.interval
-    assert ia['model.type'] == 'IABEV' and base['model.type'] == 'BEVDepth'
+    assert ia['model.type'] == 'iabev.IABEV' and base['model.type'] == 'iabev.BEVDepth'
     # SPM wraps the parent's DepthNet unchanged
     cfg_ia, cfg_base = _load(iabev_rel), _load(bevdepth_rel)
     assert cfg_ia.model.depth_net.depth_net.to_dict() == \
@@ -285,7 +285,7 @@ def test_convnext_configs_use_the_r50_iabev_components(rel):
         sub = {k: v for k, v in ia.items() if k.startswith(prefix)}
         sub_ref = {k: v for k, v in ref.items() if k.startswith(prefix)}
         assert sub == sub_ref, prefix
-    assert ia['model.img_backbone.type'] == 'ConvNeXt'
+    assert ia['model.img_backbone.type'] == 'iabev.ConvNeXt'
     assert ia['model.img_backbone.arch'] == 'base'
 
 
@@ -295,7 +295,7 @@ def test_ablation_sets_exactly_the_switches_of_its_row(name):
     first_line = (CONFIGS / ABLATIONS / name).read_text().splitlines()[0]
     assert phrase in first_line, first_line
     cfg = _load(ABLATIONS + name)
-    assert cfg.model.type == 'IABEV'
+    assert cfg.model.type == 'iabev.IABEV'
     assert switches(cfg) == expected
     # nothing but the switches differs from the full IA-BEV R50 config
     changed = _differing(_flat_config(ABLATIONS + name),

@@ -123,7 +123,7 @@ def resolve(cfg, key: str):
                 if arg is None else _get(hooks[0], arg.split('.')))
     path = key.split('.')
     if key.startswith('model.depth_net.') and \
-            cfg.model.depth_net.type == 'StructuralPriorsDepthNet':
+            cfg.model.depth_net.type == 'iabev.StructuralPriorsDepthNet':
         path = ['model', 'depth_net', 'depth_net'] + path[2:]
     return _get(cfg, path)
 
@@ -190,6 +190,9 @@ def test_config_holds_the_table(rel):
         if scope == 'code' or not in_scope(scope, rel):
             continue
         want, got = expected(value), resolve(cfg, key)
+        if key.endswith('type') and isinstance(got, str) and \
+                isinstance(want, str):     # configs scope types (iabev.X)
+            got, want = got.rpartition('.')[2], want.rpartition('.')[2]
         if want is ABSENT:
             assert got is ABSENT, f'{rel}: {key} = {got!r}, expected it unset'
         elif isinstance(want, dict) and key.count(':') and '.' not in \
@@ -218,7 +221,7 @@ def test_cpu_demo_configs_take_no_nuscenes_only_value():
         assert resolve(cfg, 'model.img_backbone.init_cfg') in (None, ABSENT), rel
         assert resolve(cfg, 'model.depth_net.use_dcn') is ABSENT, rel
         assert resolve(cfg, 'model.bbox_head.train_cfg') is ABSENT, rel
-        assert cfg.optim_wrapper.type == 'AutocastOptimWrapper', rel
+        assert cfg.optim_wrapper.type == 'iabev.AutocastOptimWrapper', rel
         assert not cfg.auto_scale_lr.enable, rel
         assert resolve(cfg, 'hook:EMAHook') is ABSENT, rel
         assert resolve(cfg, 'model.view_transformer.conventions') is ABSENT

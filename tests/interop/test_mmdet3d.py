@@ -6,7 +6,8 @@ Exercised here: mmdet3d's config inheritance (``mmdet3d::`` bases) and
 ``CenterHead`` (``loss`` with ``GaussianFocalLoss`` / ``L1Loss`` of mmdet,
 ``predict_by_feat`` with ``nms_type='circle'``, numba) and its
 ``CenterPointBBoxCoder``.  Compiled mmcv ops (rotated NMS, rotated IoU) are
-checked to raise with the conftest's ``mmcv._ext`` stand-in.
+checked to raise with the ``mmcv._ext`` stand-in of
+:mod:`iabev_plugin.compat.mmcv_lite` (imported by this folder's conftest).
 """
 import copy
 import importlib
@@ -32,6 +33,7 @@ from mmdet3d.structures import (Det3DDataSample,  # noqa: E402
 from mmengine.model import BaseModule  # noqa: E402
 
 import iabev_plugin  # noqa: F401,E402
+from iabev_plugin.compat.mmcv_lite import MmcvLiteOpUnavailable  # noqa: E402
 from iabev_plugin.models.depth import (InstanceParser,  # noqa: E402
                                        SelfBoostingStereo,
                                        StructuralPriorsDepthNet)
@@ -52,7 +54,7 @@ BEVFUSION_CONFIG = REPO / 'examples' / 'mmdet3d' / \
     'bevfusion_iabev_view_transform.py'
 BEVFUSION_BASE = 'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py'
 TINY_IABEV = REPO / 'configs' / 'tests' / 'iabev_tiny_synthetic.py'
-# mmcv's ops loaded against the conftest's stand-in (not in sys.modules)
+# mmcv's ops loaded against iabev_plugin.compat.mmcv_lite's stand-in
 STAND_IN = getattr(importlib.import_module('mmcv.ops.nms').ext_module,
                    'IS_STAND_IN', False)
 
@@ -343,11 +345,15 @@ def test_compiled_ops_raise_with_the_stand_in(mixed_cfg, mmdet3d_scope):
     inputs, samples = make_batch()
     with torch.no_grad():
         feats, _, _ = model.bev_features(inputs, samples)
-        with pytest.raises(RuntimeError, match='nms_rotated is a compiled op'):
+        with pytest.raises(MmcvLiteOpUnavailable,
+                           match=r'mmcv\._ext\.nms_rotated is a compiled mmcv '
+                                 r'op, and mmcv-lite has no compiled ops'):
             model.bbox_head.predict_by_feat(model.bbox_head(feats),
                                             [s.metainfo for s in samples])
     boxes = samples[0].gt_instances_3d.bboxes_3d
-    with pytest.raises(RuntimeError, match='box_iou_rotated is a compiled op'):
+    with pytest.raises(MmcvLiteOpUnavailable,
+                       match=r'mmcv\._ext\.box_iou_rotated is a compiled '
+                             r'mmcv op, and mmcv-lite has no compiled ops'):
         LiDARInstance3DBoxes.overlaps(boxes, boxes)
 
 

@@ -91,24 +91,24 @@ train_dataloader = dict(
     batch_size=8,
     num_workers=4,
     persistent_workers=True,
-    sampler=dict(type='DefaultSampler', shuffle=True),
-    collate_fn=dict(type='pseudo_collate'),
+    sampler=dict(type='mmengine.DefaultSampler', shuffle=True),
+    collate_fn=dict(type='mmengine.pseudo_collate'),
     dataset=train_dataset)
 val_dataloader = dict(
     batch_size=1,
     num_workers=4,
     persistent_workers=True,
     drop_last=False,
-    sampler=dict(type='DefaultSampler', shuffle=False),
-    collate_fn=dict(type='pseudo_collate'),
+    sampler=dict(type='mmengine.DefaultSampler', shuffle=False),
+    collate_fn=dict(type='mmengine.pseudo_collate'),
     dataset=val_dataset)
 test_dataloader = val_dataloader
 
 val_evaluator = [
-    dict(type='iabev.NuScenesDetectionMetric',
+    dict(type='iabev.NuScenesDetectionMetric', _scope_='iabev',
          ann_file=data_root + val_ann_file,
          data_root=data_root,
          classes=class_names),
-    dict(type='iabev.DepthMetric'),
+    dict(type='iabev.DepthMetric', _scope_='iabev'),
 ]
 test_evaluator = val_evaluator

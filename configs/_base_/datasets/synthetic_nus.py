@@ -31,9 +31,9 @@ val_dataloader = dict(batch_size=1, num_workers=2,
                                    pipeline=test_pipeline))
 test_dataloader = val_dataloader
 val_evaluator = [
-    dict(type='iabev.NuScenesDetectionMetric',
+    dict(type='iabev.NuScenesDetectionMetric', _scope_='iabev',
          ann_file=data_root + 'nuscenes_infos_val.pkl', data_root=data_root,
          classes=_base_.class_names),
-    dict(type='iabev.DepthMetric', constant_baseline=True),
+    dict(type='iabev.DepthMetric', _scope_='iabev', constant_baseline=True),
 ]
 test_evaluator = val_evaluator

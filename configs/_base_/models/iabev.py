@@ -35,30 +35,30 @@ def iabev_model(base, stereo_channels=64, shared_depth_net=None, **model):
         `img_neck=dict(in_channels=...)`), anything else is set.
     """
     delta = dict(
-        type='IABEV',
+        type='iabev.IABEV',
         # stride-4 features for temporal stereo (first backbone stage,
         # projected)
         img_neck=dict(return_stereo_feat=True, stereo_in_index=0,
                       stereo_channels=stereo_channels),
         # Structural Priors Mining: the shared DepthNet + 6 category decoders
-        depth_net=dict(_delete_=True, type='StructuralPriorsDepthNet',
+        depth_net=dict(_delete_=True, type='iabev.StructuralPriorsDepthNet',
                        depth_net=(base.model.depth_net
                                   if shared_depth_net is None
                                   else shared_depth_net),
                        num_groups=6, decoder_mode='category',
                        use_box_embedding=True),
-        instance_parser=dict(type='InstanceParser', stride=base.feat_stride,
+        instance_parser=dict(type='iabev.InstanceParser', stride=base.feat_stride,
                              score_thr=0.3),
         # Self-Boosting Learning: 2 rounds, 12 then 20 hypotheses (paper);
         # one count per round
-        stereo=dict(type='SelfBoostingStereo', in_channels=stereo_channels,
+        stereo=dict(type='iabev.SelfBoostingStereo', in_channels=stereo_channels,
                     depth_bins=base.depth_bins, rounds=2,
                     num_hypotheses=[12, 20], sigma_thr=1.0),
         # lambda_3 = 0.5, lambda_4 = 2.0 (detection 1.0 and depth BCE 3.0 are
         # the parent's).  L_rel as offsets from the instance depth: the
         # reading chosen on held-out training scenes (docs/readings.md); the
         # printed formula is rel_reading='as_printed'
-        instance_depth_loss=dict(type='InstanceDepthLoss',
+        instance_depth_loss=dict(type='iabev.InstanceDepthLoss',
                                  depth_bins=base.depth_bins,
                                  loss_abs_weight=0.5, loss_rel_weight=2.0,
                                  rel_reading='instance_offset'),

@@ -148,7 +148,9 @@ def load_local_pretrained(module: nn.Module,
 
 
 def _is_pretrained(cfg: dict) -> bool:
-    return cfg.get('type') in ('Pretrained', PretrainedInit)
+    # configs scope the type ('mmengine.Pretrained'); ours handles both
+    return cfg.get('type') in ('Pretrained', 'mmengine.Pretrained',
+                               PretrainedInit)
 
 
 class LocalPretrainedMixin:
