@@ -15,7 +15,9 @@ custom_hooks = [dict(type='iabev.IterationSeedHook'),
                 dict(type='iabev.NonFiniteGuardHook', max_skipped_steps=3)]
 env_cfg = dict(cudnn_benchmark=False,
                mp_cfg=dict(mp_start_method='fork', opencv_num_threads=0),
-               dist_cfg=dict(backend='nccl'))
+               # no backend: it follows the device (nccl with CUDA, gloo
+               # without; iabev_plugin/engine/distributed.py)
+               dist_cfg=dict())
 log_processor = dict(type='mmengine.LogProcessor', window_size=50, by_epoch=True)
 log_level = 'INFO'
 load_from = None

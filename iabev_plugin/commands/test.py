@@ -21,7 +21,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
-    from ..engine.distributed import prepare_cpu_distributed
+    from ..engine.distributed import prepare_distributed
     from iabev_plugin.utils.config import build_runner, load_config
     from iabev_plugin.utils.validation import check_input_file, check_output_dir
 
@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     check_output_dir(cfg.work_dir, 'work dir')
     cfg.launcher = args.launcher
     cfg.load_strict = args.strict
-    prepare_cpu_distributed(cfg)  # torchrun on a CPU-only machine (gloo)
+    prepare_distributed(cfg)  # torchrun: backend by device (gloo on CPU)
     cfg.load_from = args.checkpoint
     runner = build_runner(cfg)
     metrics = runner.test()

@@ -79,7 +79,7 @@ def latest_checkpoint(work_dir: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
-    from ..engine.distributed import prepare_cpu_distributed
+    from ..engine.distributed import prepare_distributed
     from iabev_plugin.utils.config import (build_runner, check_train_schedule,
                                            load_config)
     from iabev_plugin.utils.validation import (check_input_file,
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
     check_train_schedule(cfg)
     cfg.launcher = args.launcher
     cfg.load_strict = args.strict
-    prepare_cpu_distributed(cfg)  # torchrun on a CPU-only machine (gloo)
+    prepare_distributed(cfg)  # torchrun: backend by device (gloo on CPU)
     if args.amp:
         apply_amp(cfg)
     if args.resume == 'auto':

@@ -2,7 +2,8 @@
 from .checkpoint import (checkpoint_safe_globals, register_safe_checkpoint_loader,
                          safe_torch_load)
 from .diagnostics import GradientDiagnosticsHook
-from .distributed import prepare_cpu_distributed
+from .distributed import (choose_backend, prepare_cpu_distributed,
+                          prepare_distributed)
 from .hooks import (IterationSeedHook, NonFiniteGuardHook, NonFiniteLossError,
                     iteration_seed)
 from .optim_wrapper import AutocastOptimWrapper
@@ -14,5 +15,6 @@ register_safe_checkpoint_loader()
 __all__ = ['checkpoint_safe_globals', 'register_safe_checkpoint_loader',
            'safe_torch_load', 'IterationSeedHook', 'iteration_seed',
            'NonFiniteGuardHook', 'NonFiniteLossError', 'CheckedRunner',
-           'prepare_cpu_distributed', 'AutocastOptimWrapper',
+           'prepare_cpu_distributed', 'prepare_distributed', 'choose_backend',
+           'AutocastOptimWrapper',
            'GradientDiagnosticsHook', 'CPUThreadsHook']
