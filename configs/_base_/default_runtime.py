@@ -7,7 +7,12 @@ default_hooks = dict(
     param_scheduler=dict(type='mmengine.ParamSchedulerHook'),
     checkpoint=dict(type='mmengine.CheckpointHook', interval=1, max_keep_ckpts=3),
     sampler_seed=dict(type='mmengine.DistSamplerSeedHook'),
+    # off unless `iabev test --show-dir DIR` (mmdet3d's convention)
+    visualization=dict(type='iabev.BEVVisualizationHook', draw=False),
 )
+# the demo's pictures (cameras + BEV, depth) for the visualization hook
+visualizer = dict(type='iabev.BEVDetLocalVisualizer',
+                  vis_backends=[dict(type='mmengine.LocalVisBackend')])
 # Dropout etc. draw per-iteration seeds, so `--resume` reproduces a run.
 custom_hooks = [dict(type='iabev.IterationSeedHook'),
                 # a NaN / inf loss or gradient skips the step; more than

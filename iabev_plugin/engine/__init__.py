@@ -9,6 +9,7 @@ from .hooks import (IterationSeedHook, NonFiniteGuardHook, NonFiniteLossError,
 from .optim_wrapper import AutocastOptimWrapper
 from .runner import CheckedRunner
 from .threads import CPUThreadsHook
+from .visualization_hook import BEVVisualizationHook
 
 register_safe_checkpoint_loader()
 
@@ -17,4 +18,4 @@ __all__ = ['checkpoint_safe_globals', 'register_safe_checkpoint_loader',
            'NonFiniteGuardHook', 'NonFiniteLossError', 'CheckedRunner',
            'prepare_cpu_distributed', 'prepare_distributed', 'choose_backend',
            'AutocastOptimWrapper',
-           'GradientDiagnosticsHook', 'CPUThreadsHook']
+           'GradientDiagnosticsHook', 'CPUThreadsHook', 'BEVVisualizationHook']
