@@ -1,15 +1,4 @@
 # IA-BEV R50, 2 key frames, 256x704, nuScenes, the paper's ablation setup
-# (24 epochs, no CBGS, no EMA): Table 3, row 4, SPM + SBL (0.367 mAP /
-# 0.461 NDS).  The BEVDepth baseline with only the depth components and
-# losses swapped.  The main-results setup (Table 1):
-# iabev_r50_2key_256x704_20e_cbgs_ema_nus.py.
-_base_ = ['../bevdepth/bevdepth_r50_2key_256x704_nus.py']
-
-import runpy  # noqa: E402  (the IA-BEV delta, below)
-
-# The BEVDepth model with the IA-BEV delta (../_base_/models/iabev.py: SPM
-# around the parent's DepthNet, the InstanceParser, SBL with 2 rounds of 12
-# and 20 hypotheses, the instance depth losses, stride-4 stereo features).
-__iabev = runpy.run_path('{{ fileDirname }}/../_base_/models/iabev.py')
-stereo_channels = 64
-model = __iabev['iabev_model'](_base_, stereo_channels=stereo_channels)
+# ALIAS (old name, kept for one release): the config is iabev-2key_r50_secondfpn_8xb8-24e_nus-256x704.py;
+# see README "Config names".
+_base_ = ['./iabev-2key_r50_secondfpn_8xb8-24e_nus-256x704.py']

@@ -13,7 +13,7 @@
 # Both must end with '/'.  (Config variables are resolved per file, so a
 # `--cfg-options data_root=...` would not reach the pipeline and evaluator
 # copies; mmengine's `{{$ENV:default}}` substitution reaches all of them.)
-_base_ = ['../bevdepth/bevdepth_r18_2key_synthetic_cpu.py']
+_base_ = ['../bevdepth/bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py']
 
 # Defaults are absolute (the repository's data/synth_tiny/, found from this
 # file): a relative ann_file would be joined to data_root by the dataset.

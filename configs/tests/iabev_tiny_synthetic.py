@@ -1,6 +1,6 @@
 # TINY IA-BEV for the end-to-end tests (tests/models/detectors/test_iabev.py):
 # the tiny BEVDepth test config with the IA-BEV delta swapped in exactly
-# as configs/iabev/iabev_r50_2key_256x704_nus.py swaps it into the R50
+# as configs/iabev/iabev-2key_r50_secondfpn_8xb8-24e_nus-256x704.py swaps it into the R50
 # baseline (configs/_base_/models/iabev.py), at tiny widths.  Not a model to train.
 #
 # Data: as the parent, from IABEV_TINY_DATA_ROOT / IABEV_TINY_INFO_ROOT

@@ -157,6 +157,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f'error: script {script!r} does not exist', file=sys.stderr)
         return 2
     sys.argv = list(argv)
+    # the script reads the config before it imports iabev_plugin: let
+    # `iabev::` bases resolve
+    from iabev_plugin.utils.packaged_configs import enable_iabev_config_scope
+    enable_iabev_config_scope()
     # as ``python SCRIPT`` would: the script's folder first on the path
     sys.path.insert(0, os.path.dirname(os.path.abspath(script)))
     runpy.run_path(script, run_name='__main__')

@@ -97,7 +97,9 @@ def check_overrides(cfg: Config, options: Optional[Dict[str, Any]]) -> None:
 def load_config(path: str, options: Optional[Dict[str, Any]] = None,
                 work_dir: Optional[str] = None) -> Config:
     """Read a config file, apply checked overrides and pick the work dir."""
+    from iabev_plugin.utils.packaged_configs import resolve_config_path
     from iabev_plugin.utils.validation import check_input_file
+    path = resolve_config_path(path)   # iabev::REL, packaged configs/REL
     check_input_file(path, 'config file')
     cfg = read_config(path)
     check_overrides(cfg, options)

@@ -23,6 +23,10 @@ ALL_CONFIGS = sorted(p.relative_to(CONFIGS).as_posix()
                      for p in CONFIGS.rglob('*.py')
                      if p.relative_to(CONFIGS).parts[0] not in
                      ('mmdet3d', '_base_'))
+# old names kept as aliases of the new ones (tests/configs/test_config_names.py
+# checks they load the same config): built once, under the new name
+BUILT_CONFIGS = [rel for rel in ALL_CONFIGS
+                 if '# ALIAS (old name' not in (CONFIGS / rel).read_text()]
 MMDET3D = all(importlib.util.find_spec(m) is not None
               for m in ('mmcv', 'mmdet', 'mmdet3d'))
 USER_CONFIG = '''\
@@ -51,6 +55,7 @@ def _our_names() -> set:
     import iabev_plugin.engine  # noqa: F401
     import iabev_plugin.evaluation  # noqa: F401
     import iabev_plugin.models  # noqa: F401
+    import iabev_plugin.visualization  # noqa: F401
     from iabev_plugin import registry
     from mmengine.registry import Registry
     return {name for value in vars(registry).values()
@@ -94,7 +99,7 @@ def _evaluator_cfgs(cfg):
 
 
 @pytest.mark.skipif(not MMDET3D, reason='make install-mmdet3d')
-@pytest.mark.parametrize('rel', ALL_CONFIGS)
+@pytest.mark.parametrize('rel', BUILT_CONFIGS)
 def test_builds_under_the_mmdet3d_scope(rel, tmp_path, monkeypatch):
     user = tmp_path / 'user_config.py'
     user.write_text(USER_CONFIG.format(base=CONFIGS / rel))

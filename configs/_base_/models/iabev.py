@@ -2,7 +2,7 @@
 # written once for every IA-BEV config.  An IA-BEV config inherits its
 # BEVDepth parent and runs this file:
 #
-#   _base_ = ['../bevdepth/bevdepth_r50_2key_256x704_nus.py']
+#   _base_ = ['../bevdepth/bevdepth-2key_r50_secondfpn_8xb8-24e_nus-256x704.py']
 #   import runpy
 #   __iabev = runpy.run_path('{{ fileDirname }}/../_base_/models/iabev.py')
 #   stereo_channels = 64

@@ -1,3 +1,4 @@
 # Table 5: SBL with 0 round(s) (0 = no stereo; the paper's default is 2).
-_base_ = ['./iabev_r50_sbl_only.py']
-model = dict(stereo=dict(rounds=0, num_hypotheses=[]))   # one count per round
+# ALIAS (old name, kept for one release): the config is iabev-2key-sbl-rounds0_r50_secondfpn_8xb8-24e_nus-256x704.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-sbl-rounds0_r50_secondfpn_8xb8-24e_nus-256x704.py']

@@ -1,4 +1,4 @@
 # Table 3 on the demo world, row 3: SBL only (the shared DepthNet, no SPM
-# decoders / instance losses).
-_base_ = ['../../iabev_r18_2key_synthetic_cpu.py']
-model = dict(depth_net=dict(decoder_mode='shared'), instance_depth_loss=None)
+# ALIAS (old name, kept for one release): the config is iabev-2key-sbl-only_r18_secondfpn_1xb2-1000it_synthetic-cpu.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-sbl-only_r18_secondfpn_1xb2-1000it_synthetic-cpu.py']

@@ -1,3 +1,4 @@
 # Table 5 on the demo world: SBL with 1 round (12 hypotheses).
-_base_ = ['./iabev_r18_synthetic_cpu_sbl_only.py']
-model = dict(stereo=dict(rounds=1, num_hypotheses=[12]))   # one count per round
+# ALIAS (old name, kept for one release): the config is iabev-2key-sbl-rounds1_r18_secondfpn_1xb2-1000it_synthetic-cpu.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-sbl-rounds1_r18_secondfpn_1xb2-1000it_synthetic-cpu.py']

@@ -1,4 +1,4 @@
 # Table 5 on the demo world: SBL with 2 rounds (12, 20 hypotheses; the paper's
-# default, = SBL only).
-_base_ = ['./iabev_r18_synthetic_cpu_sbl_only.py']
-model = dict(stereo=dict(rounds=2))
+# ALIAS (old name, kept for one release): the config is iabev-2key-sbl-rounds2_r18_secondfpn_1xb2-1000it_synthetic-cpu.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-sbl-rounds2_r18_secondfpn_1xb2-1000it_synthetic-cpu.py']

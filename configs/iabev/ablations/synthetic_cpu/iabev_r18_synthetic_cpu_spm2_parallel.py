@@ -1,4 +1,4 @@
 # Table 4 on the demo world, #2: parallel decoders that all see every object
-# (PD), no instance losses.
-_base_ = ['./iabev_r18_synthetic_cpu_spm_only.py']
-model = dict(depth_net=dict(decoder_mode='parallel'), instance_depth_loss=None)
+# ALIAS (old name, kept for one release): the config is iabev-2key-spm2-parallel_r18_secondfpn_1xb2-1000it_synthetic-cpu.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-spm2-parallel_r18_secondfpn_1xb2-1000it_synthetic-cpu.py']

@@ -1,3 +1,4 @@
 # Table 4 on the demo world, #4: CD + absolute instance depth loss.
-_base_ = ['./iabev_r18_synthetic_cpu_spm_only.py']
-model = dict(instance_depth_loss=dict(loss_rel_weight=0.0))
+# ALIAS (old name, kept for one release): the config is iabev-2key-spm4-category-abs_r18_secondfpn_1xb2-1000it_synthetic-cpu.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-spm4-category-abs_r18_secondfpn_1xb2-1000it_synthetic-cpu.py']

@@ -1,3 +1,4 @@
 # Table 3 on the demo world, row 2: SPM only (no stereo).
-_base_ = ['../../iabev_r18_2key_synthetic_cpu.py']
-model = dict(stereo=None, img_neck=dict(return_stereo_feat=False))
+# ALIAS (old name, kept for one release): the config is iabev-2key-spm-only_r18_secondfpn_1xb2-1000it_synthetic-cpu.py;
+# see README "Config names".
+_base_ = ['./iabev-2key-spm-only_r18_secondfpn_1xb2-1000it_synthetic-cpu.py']

@@ -1,0 +1,3 @@
+Import:
+  - configs/bevdepth/metafile.yml
+  - configs/iabev/metafile.yml
