@@ -6,13 +6,20 @@
 # Everything else (Swin image backbone, LiDAR branch, fuser, TransFusion head,
 # pipelines, schedule) is BEVFusion's nuScenes camera + LiDAR config.
 #
-# Run from an mmdetection3d checkout (BEVFusion's projects/ is not in the
-# wheel, and its LiDAR branch, voxelisation and head need compiled ops):
-#   MMDET3D_ROOT=/path/to/mmdetection3d python tools/train.py \
+# BEVFusion's projects/ is not in the mmdet3d 1.4.0 wheel (its mmdet3d/.mim holds
+# configs/ and tools/ only), so this needs an mmdetection3d v1.4.0 checkout, whose
+# root is MMDET3D_ROOT (required: a missing MMDET3D_ROOT is an error, not a
+# path next to this file), on PYTHONPATH for the `projects` package:
+#   git clone -b v1.4.0 https://github.com/open-mmlab/mmdetection3d "$MMDET3D_ROOT"
+#   MMDET3D_ROOT=/path/to/mmdetection3d PYTHONPATH=/path/to/mmdetection3d \
+#       python /path/to/mmdetection3d/tools/train.py \
 #       /path/to/iabev-plugin/examples/mmdet3d/bevfusion_iabev_view_transform.py
-# See README "Using IA-BEV inside mmdet3d" for the depth / instance losses
-# (BEVFusion's loss() sees only the BEV map) and for the 2D instances.
-_base_ = ['{{$MMDET3D_ROOT:.}}/projects/BEVFusion/configs/'
+# BEVFusion's LiDAR branch (voxelisation, sparse convolutions) and its bev_pool
+# need compiled ops: a full mmcv and BEVFusion's own CUDA extension
+# (`python projects/BEVFusion/setup.py develop` in the checkout).  With
+# mmcv-lite (`python -m iabev_plugin.compat.mmcv_lite tools/train.py ...`) the
+# config builds up to the first compiled op, which then raises naming itself.
+_base_ = ['{{$MMDET3D_ROOT:}}/projects/BEVFusion/configs/'
           'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py']
 custom_imports = dict(imports=['projects.BEVFusion.bevfusion', 'iabev_plugin'],
                       allow_failed_imports=False)

@@ -11,6 +11,7 @@ checked to raise with the ``mmcv._ext`` stand-in of
 """
 import copy
 import importlib
+import importlib.util
 import math
 from pathlib import Path
 
@@ -373,6 +374,19 @@ def test_full_iabev_builds_under_the_mmdet3d_scope(mmdet3d_scope):
     assert state.keys() == ref.keys()
     for key in state:
         assert torch.equal(state[key], ref[key]), key
+
+
+def test_bevfusion_example_needs_mmdet3d_root(monkeypatch):
+    """Without MMDET3D_ROOT the example is a clear error, not a path next to
+    itself; BEVFusion's projects/ is not in the wheel (so CI has only the
+    stand-in below)."""
+    monkeypatch.delenv('MMDET3D_ROOT', raising=False)
+    with pytest.raises(KeyError, match='MMDET3D_ROOT'):
+        Config.fromfile(str(BEVFUSION_CONFIG), import_custom_modules=False)
+    wheel = Path(importlib.util.find_spec('mmdet3d').origin).parent
+    assert not list(wheel.rglob('BEVFusion')), 'the wheel ships BEVFusion now'
+    header = BEVFUSION_CONFIG.read_text()
+    assert 'PYTHONPATH=/path/to/mmdetection3d' in header
 
 
 def test_readme_bevfusion_config_swaps_in_the_adapter(tmp_path, mmdet3d_scope,
