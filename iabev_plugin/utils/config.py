@@ -115,7 +115,10 @@ def load_config(path: str, options: Optional[Dict[str, Any]] = None,
 def read_config(path: str) -> Config:
     """``Config.fromfile`` whose failures name the config file: a syntax
     error (with its line), a missing ``_base_`` file, a name the file does
-    not define, ... (mmengine reports some as ``"<unknown>", line 2``)."""
+    not define, ... (mmengine reports some as ``"<unknown>", line 2``).
+    ``iabev::REL`` and packaged ``configs/REL`` paths are resolved first."""
+    from iabev_plugin.utils.packaged_configs import resolve_config_path
+    path = resolve_config_path(path)
     try:
         return Config.fromfile(path)
     except FileNotFoundError as err:
