@@ -235,7 +235,12 @@ MAIN_KEYS = ('train_dataloader.dataset', 'param_scheduler', 'train_cfg.max_epoch
 @pytest.mark.parametrize('main', [r for r in NUS_CONFIGS if '_20e_cbgs_ema_' in r])
 def test_main_setup_differs_from_the_ablation_setup_only_in_schedule(main):
     from test_configs import _differing, _flat_config
-    first = (CONFIGS / main).read_text().splitlines()[:4]
+    text = (CONFIGS / main).read_text()
+    alias = re.search(r"^# ALIAS \(old name.*\n.*\n_base_ = \['\./([^']+)'\]", text,
+                      re.M)
+    if alias:   # an old name: the header is the renamed file's
+        text = (CONFIGS / main).with_name(alias.group(1)).read_text()
+    first = text.splitlines()[:4]
     assert re.search(r'Table [12] \(nuScenes (val|test)\), row ', ' '.join(first)), \
         'the header names its paper table and row'
     base = main.replace('_20e_cbgs_ema', '')
