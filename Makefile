@@ -10,8 +10,8 @@ TORCH_VERSION ?= 2.13.0
 
 # mmdetection3d interop (tests/interop): pure wheels only, --no-deps so that pip
 # cannot touch our pins (letting it resolve pulls numpy 2 and opencv-python).
-# mmcv-lite has no compiled ops: the tests stand in for mmcv._ext (their
-# conftest, never the package).  numba / llvmlite: mmdet3d's box ops and circle
+# mmcv-lite has no compiled ops: the opt-in iabev_plugin.compat.mmcv_lite
+# stands in for mmcv._ext (the tests use it as a user does).  numba / llvmlite: mmdet3d's box ops and circle
 # NMS; trimesh, six, terminaltables: imported by mmdet3d / mmdet at import.
 # mmengine's `mmdet3d::` config bases need pkg_resources: setuptools is added
 # only to a venv that has none.
@@ -52,7 +52,8 @@ test: install install-mmdet3d
 	$(PY) -m pytest tests
 
 test-mmdet3d: install-mmdet3d
-	$(PY) -m pytest tests/interop tests/registry
+	$(PY) -m pytest tests/interop tests/compat tests/registry \
+		tests/configs/test_mmdet3d_scope.py
 
 demo: install
 	$(PY) -m iabev_plugin demo
