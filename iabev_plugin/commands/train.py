@@ -50,11 +50,11 @@ def apply_amp(cfg, cuda: Optional[bool] = None) -> None:
     cuda = torch.cuda.is_available() if cuda is None else cuda
     wrapper = cfg.optim_wrapper
     if cuda:
-        wrapper.type = 'AmpOptimWrapper'
+        wrapper.type = 'mmengine.AmpOptimWrapper'
         for key in ('enabled', 'device_type'):   # AutocastOptimWrapper's own
             wrapper.pop(key, None)
     else:
-        wrapper.type = 'AutocastOptimWrapper'
+        wrapper.type = 'iabev.AutocastOptimWrapper'
         wrapper.dtype = 'auto'
 
 
@@ -83,7 +83,7 @@ def latest_checkpoint(work_dir: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
-    from ..engine.distributed import prepare_cpu_distributed
+    from ..engine.distributed import prepare_distributed
     from iabev_plugin.utils.config import (build_runner, check_train_schedule,
                                            load_config)
     from iabev_plugin.utils.validation import (check_input_file,
@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     check_train_schedule(cfg)
     cfg.launcher = args.launcher
     cfg.load_strict = args.strict
-    prepare_cpu_distributed(cfg)  # torchrun on a CPU-only machine (gloo)
+    prepare_distributed(cfg)  # torchrun: backend by device (gloo on CPU)
     if args.amp:
         apply_amp(cfg)
     if args.resume == 'auto':

@@ -127,7 +127,9 @@ def check_overrides(cfg: Config, options: Optional[Dict[str, Any]]) -> None:
 def load_config(path: str, options: Optional[Dict[str, Any]] = None,
                 work_dir: Optional[str] = None) -> Config:
     """Read a config file, apply checked overrides and pick the work dir."""
+    from iabev_plugin.utils.packaged_configs import resolve_config_path
     from iabev_plugin.utils.validation import check_input_file
+    path = resolve_config_path(path)   # iabev::REL, packaged configs/REL
     check_input_file(path, 'config file')
     cfg = read_config(path)
     check_overrides(cfg, options)
@@ -143,7 +145,10 @@ def load_config(path: str, options: Optional[Dict[str, Any]] = None,
 def read_config(path: str) -> Config:
     """``Config.fromfile`` whose failures name the config file: a syntax
     error (with its line), a missing ``_base_`` file, a name the file does
-    not define, ... (mmengine reports some as ``"<unknown>", line 2``)."""
+    not define, ... (mmengine reports some as ``"<unknown>", line 2``).
+    ``iabev::REL`` and packaged ``configs/REL`` paths are resolved first."""
+    from iabev_plugin.utils.packaged_configs import resolve_config_path
+    path = resolve_config_path(path)
     try:
         return Config.fromfile(path)
     except FileNotFoundError as err:

@@ -6,10 +6,12 @@ Exercised here: mmdet3d's config inheritance (``mmdet3d::`` bases) and
 ``CenterHead`` (``loss`` with ``GaussianFocalLoss`` / ``L1Loss`` of mmdet,
 ``predict_by_feat`` with ``nms_type='circle'``, numba) and its
 ``CenterPointBBoxCoder``.  Compiled mmcv ops (rotated NMS, rotated IoU) are
-checked to raise with the conftest's ``mmcv._ext`` stand-in.
+checked to raise with the ``mmcv._ext`` stand-in of
+:mod:`iabev_plugin.compat.mmcv_lite` (imported by this folder's conftest).
 """
 import copy
 import importlib
+import importlib.util
 import math
 from pathlib import Path
 
@@ -32,6 +34,7 @@ from mmdet3d.structures import (Det3DDataSample,  # noqa: E402
 from mmengine.model import BaseModule  # noqa: E402
 
 import iabev_plugin  # noqa: F401,E402
+from iabev_plugin.compat.mmcv_lite import MmcvLiteOpUnavailable  # noqa: E402
 from iabev_plugin.models.depth import (InstanceParser,  # noqa: E402
                                        SelfBoostingStereo,
                                        StructuralPriorsDepthNet)
@@ -52,7 +55,7 @@ BEVFUSION_CONFIG = REPO / 'examples' / 'mmdet3d' / \
     'bevfusion_iabev_view_transform.py'
 BEVFUSION_BASE = 'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py'
 TINY_IABEV = REPO / 'configs' / 'tests' / 'iabev_tiny_synthetic.py'
-# mmcv's ops loaded against the conftest's stand-in (not in sys.modules)
+# mmcv's ops loaded against iabev_plugin.compat.mmcv_lite's stand-in
 STAND_IN = getattr(importlib.import_module('mmcv.ops.nms').ext_module,
                    'IS_STAND_IN', False)
 
@@ -343,11 +346,15 @@ def test_compiled_ops_raise_with_the_stand_in(mixed_cfg, mmdet3d_scope):
     inputs, samples = make_batch()
     with torch.no_grad():
         feats, _, _ = model.bev_features(inputs, samples)
-        with pytest.raises(RuntimeError, match='nms_rotated is a compiled op'):
+        with pytest.raises(MmcvLiteOpUnavailable,
+                           match=r'mmcv\._ext\.nms_rotated is a compiled mmcv '
+                                 r'op, and mmcv-lite has no compiled ops'):
             model.bbox_head.predict_by_feat(model.bbox_head(feats),
                                             [s.metainfo for s in samples])
     boxes = samples[0].gt_instances_3d.bboxes_3d
-    with pytest.raises(RuntimeError, match='box_iou_rotated is a compiled op'):
+    with pytest.raises(MmcvLiteOpUnavailable,
+                       match=r'mmcv\._ext\.box_iou_rotated is a compiled '
+                             r'mmcv op, and mmcv-lite has no compiled ops'):
         LiDARInstance3DBoxes.overlaps(boxes, boxes)
 
 
@@ -367,6 +374,19 @@ def test_full_iabev_builds_under_the_mmdet3d_scope(mmdet3d_scope):
     assert state.keys() == ref.keys()
     for key in state:
         assert torch.equal(state[key], ref[key]), key
+
+
+def test_bevfusion_example_needs_mmdet3d_root(monkeypatch):
+    """Without MMDET3D_ROOT the example is a clear error, not a path next to
+    itself; BEVFusion's projects/ is not in the wheel (so CI has only the
+    stand-in below)."""
+    monkeypatch.delenv('MMDET3D_ROOT', raising=False)
+    with pytest.raises(KeyError, match='MMDET3D_ROOT'):
+        Config.fromfile(str(BEVFUSION_CONFIG), import_custom_modules=False)
+    wheel = Path(importlib.util.find_spec('mmdet3d').origin).parent
+    assert not list(wheel.rglob('BEVFusion')), 'the wheel ships BEVFusion now'
+    header = BEVFUSION_CONFIG.read_text()
+    assert 'PYTHONPATH=/path/to/mmdetection3d' in header
 
 
 def test_readme_bevfusion_config_swaps_in_the_adapter(tmp_path, mmdet3d_scope,
