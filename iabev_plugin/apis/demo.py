@@ -88,14 +88,15 @@ def ensure_synthetic_dataset(data_root: str, num_scenes: int,
                             image_size, seed)
     version = 'v1.0-trainval'
     if not (root / 'synthetic_world.json').is_file():
-        print(f'[demo] rendering the synthetic world into {root} ...', flush=True)
+        print(f'[demo] rendering the synthetic world (seed {seed}) into '
+              f'{root}', flush=True)
         make_synthetic_world(root, num_scenes=num_scenes,
                              samples_per_scene=samples_per_scene,
                              image_size=tuple(image_size), seed=seed,
                              version=version, progress=progress)
     if not all((root / f'nuscenes_infos_{s}.pkl').is_file()
                for s in ('train', 'val')):
-        print(f'[demo] writing info files into {root} ...', flush=True)
+        print(f'[demo] writing the info files of {root}', flush=True)
         create_nuscenes_infos(root, version, root, progress=progress)
     return root
 
@@ -223,6 +224,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         config, work_dir, data_root, seed=seed, iters=iters,
         load_from=load_from, cfg_options=cfg_options,
         grad_diagnostics_interval=interval)
+    log_file = getattr(runner.logger, 'log_file', None)
     t0 = time.time()
     pictures = _draw_pictures(runner, Path(work_dir), num_pictures) \
         if num_pictures else []
@@ -236,7 +238,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         seconds=dict(train=result['train_seconds'],
                      test=result['test_seconds'], pictures=time.time() - t0),
         metrics=result['metrics'],
-        pictures=[str(p) for p in pictures])
+        pictures=[str(p) for p in pictures], log_file=log_file)
     with atomic_write(osp.join(work_dir, 'demo_summary.json')) as f:
         json.dump(summary, f, indent=2)
     return summary
@@ -286,27 +288,45 @@ def warm_start(pretrain_root: str, config: str, iters: int, seed: int,
     print(f'[demo] warm start: {osp.basename(config)}, {iters} iterations on '
           f'{pretrain_root} (once; cached for later runs)', flush=True)
     from iabev_plugin.apis.training import train_then_test
+    from iabev_plugin.engine import console
     # not tested: the demo's budget goes to the two arms
-    _, result = train_then_test(config, str(warm_dir), pretrain_root,
-                                seed=seed, iters=iters,
-                                cfg_options=cfg_options, test=False)
+    with console.label('warm start (BEVDepth)'):
+        _, result = train_then_test(config, str(warm_dir), pretrain_root,
+                                    seed=seed, iters=iters,
+                                    cfg_options=cfg_options, test=False)
     record = dict(key, checkpoint=result['checkpoint'],
                   seconds=dict(train=result['train_seconds']),
                   cpu_threads=result['cpu_threads'])
     with atomic_write(str(record_path)) as f:
         json.dump(record, f, indent=2)
-    return record
+    return dict(record, trained_now=True)
+
+
+def format_comparison(summaries: Sequence[Dict[str, Any]],
+                      keys: Sequence[str] = SUMMARY_KEYS) -> str:
+    """Side-by-side table of several demo runs: how each was trained, then
+    the metrics every run has (``keys`` order)."""
+    names = [s['model'] for s in summaries]
+    lines = ['  ' + ' ' * 24 + ''.join(f'{n:>12}' for n in names)]
+
+    def row(label, values):
+        lines.append(f'  {label:<24}' + ''.join(f'{v:>12}' for v in values))
+
+    row('iterations', [str(s['max_iters']) for s in summaries])
+    row('start', ['scratch' if s.get('load_from') is None else 'warm start'
+                  for s in summaries])
+    row('train / test s', [f"{s['seconds']['train']:.0f} / "
+                           f"{s['seconds']['test']:.0f}" for s in summaries])
+    for key in keys:
+        if all(key in s['metrics'] for s in summaries):
+            row(key, [f"{s['metrics'][key]:.4f}" for s in summaries])
+    return '\n'.join(lines)
 
 
 def print_comparison(summaries: Sequence[Dict[str, Any]],
                      keys: Sequence[str] = SUMMARY_KEYS) -> None:
-    """Side-by-side table of several demo runs."""
-    names = [s['model'] for s in summaries]
-    print('\n  ' + ' ' * 24 + ''.join(f'{n:>12}' for n in names))
-    for key in keys:
-        if all(key in s['metrics'] for s in summaries):
-            row = ''.join(f"{s['metrics'][key]:12.4f}" for s in summaries)
-            print(f'  {key:<24}{row}')
+    """Print :func:`format_comparison`."""
+    print('\n' + format_comparison(summaries, keys))
 
 
 def run_demo(work_dir: str = 'work_dirs/demo',
@@ -372,6 +392,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
         ensure_synthetic_dataset(root, seed=world_seed, progress=progress,
                                  **world)
     t_data = time.time()
+    from iabev_plugin.engine import console
     protocol = None
     if from_scratch:
         runs = [train_and_evaluate(config, work_dir, data_root, cfg_options)]
@@ -383,13 +404,15 @@ def run_demo(work_dir: str = 'work_dirs/demo',
         warm = warm_start(pretrain_data_root, baseline_config,
                           warm_start_iters, train_seed, cfg_options)
         runs = []
-        for name, arm_config in (('bevdepth', baseline_config),
-                                 ('iabev', config)):
-            print(f'[demo] {name}: {iters} iterations from the warm start on '
-                  f'{data_root}', flush=True)
-            runs.append(train_and_evaluate(
-                arm_config, osp.join(work_dir, name), data_root, cfg_options,
-                seed=train_seed, iters=iters, load_from=warm['checkpoint']))
+        for name, shown, arm_config in (('bevdepth', 'BEVDepth', baseline_config),
+                                        ('iabev', 'IA-BEV', config)):
+            print(f'[demo] {shown}: {iters} iterations from the warm start on '
+                  f'{data_root}, then its val split', flush=True)
+            with console.label(shown):
+                runs.append(train_and_evaluate(
+                    arm_config, osp.join(work_dir, name), data_root,
+                    cfg_options, seed=train_seed, iters=iters,
+                    load_from=warm['checkpoint']))
         protocol = dict(
             pretrain_world=dict(world, seed=pretrain_seed,
                                 data_root=pretrain_data_root),
@@ -399,18 +422,21 @@ def run_demo(work_dir: str = 'work_dirs/demo',
                             seconds=warm['seconds']),
             iters=iters, seed=train_seed, cfg_options=cfg_options or {})
     total = time.time() - t_start
+    print_comparison(runs)
     for run in runs:
-        start = 'from scratch' if run['load_from'] is None else \
-            'from the warm start'
-        print_summary(f"{run['model']} ({osp.basename(run['config'])}, "
-                      f"{run['max_iters']} iterations {start}, train "
-                      f"{run['seconds']['train']:.0f} s)", run['metrics'])
-        print(f"  pictures: {', '.join(run['pictures'])}")
-    if len(runs) > 1:
-        print_comparison(runs)
-    summary = dict(runs=runs, protocol=protocol,
-                   seconds=dict(data=t_data - t_start, total=total))
-    with atomic_write(osp.join(work_dir, 'demo_runs.json')) as f:
+        print(f"\n  {run['model']}: {run['config']}")
+        if run.get('pictures'):
+            print(f"    pictures: {', '.join(run['pictures'])}")
+        if run.get('log_file'):
+            print(f"    log:      {run['log_file']}")
+    seconds = dict(data=t_data - t_start, total=total)
+    if protocol is not None:
+        seconds['warm_start'] = warm['seconds']['train'] \
+            if warm.get('trained_now') else 0.0
+    summary = dict(runs=runs, protocol=protocol, seconds=seconds)
+    runs_file = osp.join(work_dir, 'demo_runs.json')
+    with atomic_write(runs_file) as f:
         json.dump(summary, f, indent=2)
-    print(f'\n[demo] done in {total:.0f} s (data {t_data - t_start:.0f} s)')
+    print(f'\n[demo] done in {total:.0f} s (worlds and info files '
+          f'{t_data - t_start:.0f} s); summary: {runs_file}')
     return summary

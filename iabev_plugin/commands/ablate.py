@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 
 from mmengine.config import DictAction
+from iabev_plugin.engine.console import add_verbose_argument, set_verbose
 
 
 def _world(p, prefix: str, default: dict) -> None:
@@ -56,11 +57,13 @@ def add_parser(sub) -> None:
                    f'{HOLDOUT_SCENES}; the last ones by name)')
     p.add_argument('--cfg-options', nargs='+', action=DictAction,
                    help='overrides applied to every arm (e.g. a reading)')
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
+    set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
     from iabev_plugin.apis.ablate import (HOLDOUT_SCENES, resolve_arms,
                                           run_ablation)
     if args.holdout_scenes is not None and not args.select:

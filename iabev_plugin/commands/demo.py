@@ -4,6 +4,7 @@ from __future__ import annotations
 import argparse
 
 from iabev_plugin.utils.config import CfgOptionsAction
+from iabev_plugin.engine.console import add_verbose_argument, set_verbose
 
 
 def add_parser(sub) -> None:
@@ -44,11 +45,13 @@ def add_parser(sub) -> None:
                    '(same data, seed and --cfg-options; its own schedule) and '
                    'print both side by side')
     p.add_argument('--no-progress', action='store_true')
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
+    set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
     from iabev_plugin.apis import run_demo
     run_demo(work_dir=args.work_dir, data_root=args.data_root,
              config=args.config, cfg_options=args.cfg_options,

@@ -5,6 +5,7 @@ import argparse
 
 from iabev_plugin.utils.config import CfgOptionsAction
 from .train import add_strict_argument
+from iabev_plugin.engine.console import add_verbose_argument, set_verbose
 
 
 def add_parser(sub) -> None:
@@ -16,11 +17,13 @@ def add_parser(sub) -> None:
     p.add_argument('--launcher', choices=['none', 'pytorch', 'slurm', 'mpi'],
                    default='none')
     add_strict_argument(p)
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
+    set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
     from ..engine.distributed import prepare_cpu_distributed
     from iabev_plugin.utils.config import build_runner, load_config
     from iabev_plugin.utils.validation import check_input_file, check_output_dir

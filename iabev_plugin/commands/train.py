@@ -6,6 +6,7 @@ import os.path as osp
 from typing import Optional
 
 from iabev_plugin.utils.config import CfgOptionsAction
+from iabev_plugin.engine.console import add_verbose_argument, set_verbose
 
 
 def add_parser(sub) -> None:
@@ -22,6 +23,7 @@ def add_parser(sub) -> None:
     p.add_argument('--launcher', choices=['none', 'pytorch', 'slurm', 'mpi'],
                    default='none', help='distributed launcher (torchrun: pytorch)')
     add_strict_argument(p)
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
@@ -79,6 +81,7 @@ def latest_checkpoint(work_dir: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
+    set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
     from ..engine.distributed import prepare_cpu_distributed
     from iabev_plugin.utils.config import (build_runner, check_train_schedule,
                                            load_config)

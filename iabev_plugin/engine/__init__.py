@@ -1,4 +1,5 @@
 """Training-engine glue: mmengine hooks, loops and checkpoint handling."""
+from .console import ConsoleProgressHook
 from .checkpoint import (checkpoint_safe_globals, register_safe_checkpoint_loader,
                          safe_torch_load)
 from .diagnostics import GradientDiagnosticsHook
@@ -15,4 +16,4 @@ __all__ = ['checkpoint_safe_globals', 'register_safe_checkpoint_loader',
            'safe_torch_load', 'IterationSeedHook', 'iteration_seed',
            'NonFiniteGuardHook', 'NonFiniteLossError', 'CheckedRunner',
            'prepare_cpu_distributed', 'AutocastOptimWrapper',
-           'GradientDiagnosticsHook', 'CPUThreadsHook']
+           'GradientDiagnosticsHook', 'CPUThreadsHook', 'ConsoleProgressHook']

@@ -40,6 +40,13 @@ class CheckedRunner(Runner):
     strict_load: bool = True
     _resuming: bool = False
 
+    def build_logger(self, *args, **kwargs):
+        """mmengine's logger; in quiet mode its console shows only warnings
+        and errors (:mod:`iabev_plugin.engine.console`), the log file in the
+        work dir everything (environment and config dumps included)."""
+        from iabev_plugin.engine.console import filter_console
+        return filter_console(super().build_logger(*args, **kwargs))
+
     @classmethod
     def from_cfg(cls, cfg) -> 'CheckedRunner':
         runner = super().from_cfg(cfg)

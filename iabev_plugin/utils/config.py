@@ -181,11 +181,14 @@ def build_runner(cfg: Config):
     checkpoint loading (``cfg.load_strict``, default True), the non-finite
     loss guard, the work dir checked, and a wrong module argument in the
     config (a typo such as ``mid_chanels``) reported as a KeyError naming
-    it."""
+    it.  The console shows one progress bar per run and pass
+    (:mod:`iabev_plugin.engine.console`)."""
+    from iabev_plugin.engine.console import add_progress_hook
     from iabev_plugin.engine.runner import CheckedRunner
     from iabev_plugin.utils.validation import check_output_dir
     check_output_dir(cfg.work_dir, 'work dir')
     ensure_guard_hook(cfg)
+    add_progress_hook(cfg)
     try:
         return CheckedRunner.from_cfg(cfg)
     except TypeError as err:
