@@ -130,8 +130,12 @@ class ConsoleProgressHook(Hook):
 
     def _name(self, runner, phase: str) -> str:
         import os.path as osp
-        name = self.desc or _STATE['label'] or \
-            osp.basename(osp.normpath(runner.work_dir))
+        name = self.desc or _STATE['label']
+        if not name:
+            # the work dir's name; `iabev ablate`'s runs: <arm>/seed<N>
+            parent, name = osp.split(osp.normpath(runner.work_dir))
+            if name.startswith('seed'):
+                name = f'{osp.basename(parent)}/{name}'
         return f'{name} {phase}'
 
     def _open(self, runner, phase: str, total: Optional[int],

@@ -128,6 +128,10 @@ def test_bar_counts_test_passes_and_resumed_runs(capsys):
     hook.before_test_epoch(runner)
     hook.after_test_epoch(runner)
     assert 'iabev test' in capsys.readouterr().err
+    runner.work_dir = 'work_dirs/ablate/sbl_only/seed2'   # iabev ablate's
+    hook.before_test_epoch(runner)
+    hook.after_test_epoch(runner)
+    assert 'sbl_only/seed2 test' in capsys.readouterr().err
 
 
 def test_add_progress_hook_is_idempotent():
