@@ -26,6 +26,8 @@ from iabev_plugin.utils import atomic_write
 
 DEFAULT_CONFIG = 'configs/iabev/iabev_r18_2key_synthetic_cpu.py'
 BASELINE_CONFIG = 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py'
+# the warm start: the baseline config at the demo's warm-start learning rate
+WARM_START_CONFIG = 'configs/demo/bevdepth_r18_warm_start.py'
 DEFAULT_WORLD = dict(num_scenes=10, samples_per_scene=20, image_size=(128, 352),
                      seed=0)
 NUM_PICTURES = 2           # val samples drawn into the work dir
@@ -339,6 +341,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
              seed: int = DEFAULT_WORLD['seed'],
              compare: bool = False,
              baseline_config: str = BASELINE_CONFIG,
+             warm_start_config: Optional[str] = WARM_START_CONFIG,
              progress: bool = True,
              from_scratch: bool = False,
              pretrain_data_root: Optional[str] = None,
@@ -353,7 +356,9 @@ def run_demo(work_dir: str = 'work_dirs/demo',
     ``warm_start_iters`` iterations) is trained on a *pre-training* world
     (the demo world's parameters with seed ``pretrain_seed``, at
     ``pretrain_data_root``, default ``<data_root>_pretrain``) and cached
-    there; then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
+    there (``warm_start_config``, default the baseline config at the
+    demo's warm-start learning rate; None: ``baseline_config`` itself);
+    then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
     fine-tune ``iters`` iterations from it on the demo world with the same
     batch and schedule (:func:`iabev_plugin.apis.training.fine_tune_schedule`),
     are evaluated once on its val split and printed side by side; both are
@@ -367,9 +372,12 @@ def run_demo(work_dir: str = 'work_dirs/demo',
 
     # Bad paths fail now, not after minutes of rendering.
     check_output_dir(work_dir, '--work-dir')
+    warm_start_config = warm_start_config or baseline_config
     for cfg_file in (config, baseline_config) \
             if (compare or not from_scratch) else (config,):
         check_input_file(cfg_file, 'config file')
+    if not from_scratch:
+        check_input_file(warm_start_config, 'warm-start config file')
     world = dict(num_scenes=num_scenes, samples_per_scene=samples_per_scene,
                  image_size=image_size)
     worlds = [(data_root, seed, '--data-root')]
@@ -401,7 +409,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
                 baseline_config, osp.join(work_dir, 'baseline'), data_root,
                 cfg_options))
     else:
-        warm = warm_start(pretrain_data_root, baseline_config,
+        warm = warm_start(pretrain_data_root, warm_start_config,
                           warm_start_iters, train_seed, cfg_options)
         runs = []
         for name, shown, arm_config in (('bevdepth', 'BEVDepth', baseline_config),
@@ -417,7 +425,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
             pretrain_world=dict(world, seed=pretrain_seed,
                                 data_root=pretrain_data_root),
             eval_world=dict(world, seed=seed, data_root=data_root),
-            warm_start=dict(config=baseline_config, iters=warm_start_iters,
+            warm_start=dict(config=warm_start_config, iters=warm_start_iters,
                             checkpoint=warm['checkpoint'],
                             seconds=warm['seconds']),
             iters=iters, seed=train_seed, cfg_options=cfg_options or {})

@@ -10,7 +10,8 @@ from iabev_plugin.engine.console import add_verbose_argument, set_verbose
 def add_parser(sub) -> None:
     from iabev_plugin.apis.demo import (BASELINE_CONFIG, DEFAULT_CONFIG,
                                         DEFAULT_WORLD, FINE_TUNE_ITERS,
-                                        PRETRAIN_SEED, WARM_START_ITERS)
+                                        PRETRAIN_SEED, WARM_START_CONFIG,
+                                        WARM_START_ITERS)
     p = sub.add_parser(
         'demo', help='render the synthetic worlds; train a BEVDepth warm start '
         'on one (cached), fine-tune BEVDepth and IA-BEV from it at an equal '
@@ -33,6 +34,9 @@ def add_parser(sub) -> None:
     p.add_argument('--pretrain-seed', type=int, default=PRETRAIN_SEED,
                    help='seed of the pre-training world (its other parameters '
                    'are the demo world\'s)')
+    p.add_argument('--warm-start-config', default=WARM_START_CONFIG,
+                   help='the BEVDepth config of the warm start (cached per '
+                   'config digest)')
     p.add_argument('--warm-start-iters', type=int, default=WARM_START_ITERS)
     p.add_argument('--iters', type=int, default=FINE_TUNE_ITERS,
                    help='fine-tuning iterations of each arm')
@@ -58,6 +62,7 @@ def run(args: argparse.Namespace) -> int:
              num_scenes=args.scenes, samples_per_scene=args.samples_per_scene,
              image_size=args.image_size, seed=args.seed,
              compare=args.compare, baseline_config=args.baseline_config,
+             warm_start_config=args.warm_start_config,
              progress=not args.no_progress, from_scratch=args.from_scratch,
              pretrain_data_root=args.pretrain_data_root,
              pretrain_seed=args.pretrain_seed,

@@ -65,7 +65,8 @@ def recorder(monkeypatch, tmp_path):
 def _run(tmp_path, **kw):
     args = dict(work_dir=str(tmp_path / 'work'),
                 data_root=str(tmp_path / 'world'), config=TINY_IABEV,
-                baseline_config=TINY_BEVDEPTH, warm_start_iters=7, iters=3,
+                baseline_config=TINY_BEVDEPTH, warm_start_config=None,
+                warm_start_iters=7, iters=3,
                 progress=False, **TINY_WORLD)
     args.update(kw)
     return demo.run_demo(**args)
@@ -164,3 +165,17 @@ def test_the_protocol_end_to_end_on_tiny_worlds(tmp_path, monkeypatch):
     per_loss = iabev['grad_diagnostics']['mean_grad_norm']
     assert any(v > 0 for row in per_loss.values()
                for g, v in row.items() if g == 'spm_decoders')
+
+
+def test_the_warm_start_config_is_the_baseline_at_another_learning_rate():
+    """configs/demo/: the demo's warm start changes the learning rate of the
+    BEVDepth CPU config and nothing else (model, data, losses are the
+    baseline arm's, so the arms fine-tune a BEVDepth of their own kind)."""
+    from iabev_plugin.utils.config import load_config
+    base = load_config(str(REPO / demo.BASELINE_CONFIG), None, 'w').to_dict()
+    warm = load_config(str(REPO / demo.WARM_START_CONFIG), None,
+                       'w').to_dict()
+    base_lr = base['optim_wrapper']['optimizer'].pop('lr')
+    warm_lr = warm['optim_wrapper']['optimizer'].pop('lr')
+    assert warm_lr == warm.pop('warm_start_lr') and warm_lr != base_lr
+    assert warm == base
