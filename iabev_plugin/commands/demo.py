@@ -4,7 +4,8 @@ from __future__ import annotations
 import argparse
 
 from iabev_plugin.utils.config import CfgOptionsAction
-from iabev_plugin.engine.console import add_verbose_argument, set_verbose
+from iabev_plugin.engine.console import (add_verbose_argument, set_bars,
+                                         set_verbose)
 
 
 def add_parser(sub) -> None:
@@ -48,7 +49,8 @@ def add_parser(sub) -> None:
                    help='with --from-scratch: also train the baseline config '
                    '(same data, seed and --cfg-options; its own schedule) and '
                    'print both side by side')
-    p.add_argument('--no-progress', action='store_true')
+    p.add_argument('--no-progress', action='store_true',
+                   help='no progress bars')
     add_verbose_argument(p)
     p.set_defaults(func=run)
 
@@ -56,6 +58,7 @@ def add_parser(sub) -> None:
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
+    set_bars(not args.no_progress)
     from iabev_plugin.apis import run_demo
     run_demo(work_dir=args.work_dir, data_root=args.data_root,
              config=args.config, cfg_options=args.cfg_options,

@@ -27,7 +27,7 @@ from mmengine.hooks import Hook
 
 from iabev_plugin.registry import HOOKS
 
-_STATE = dict(verbose=True, label=None)
+_STATE = dict(verbose=True, label=None, bars=True)
 
 
 def set_verbose(verbose: bool) -> None:
@@ -40,6 +40,11 @@ def set_verbose(verbose: bool) -> None:
         # built before); later runners' are filtered by CheckedRunner
         for name in list(MMLogger._instance_dict):
             filter_console(MMLogger.get_instance(name))
+
+
+def set_bars(enabled: bool) -> None:
+    """False: no progress bars (``--no-progress``); the filter stays."""
+    _STATE['bars'] = bool(enabled)
 
 
 def is_verbose() -> bool:
@@ -141,7 +146,7 @@ class ConsoleProgressHook(Hook):
     def _open(self, runner, phase: str, total: Optional[int],
               initial: int = 0) -> None:
         self._close()
-        if not is_verbose():
+        if not is_verbose() and _STATE['bars']:
             self._bar = progress_bar(total, self._name(runner, phase),
                                      initial=initial)
 
@@ -176,7 +181,7 @@ class ConsoleProgressHook(Hook):
     def before_val_epoch(self, runner) -> None:
         self._pending = self._bar    # val inside training: pause the bar
         self._bar = None
-        if not is_verbose():
+        if not is_verbose() and _STATE['bars']:
             self._bar = progress_bar(self._loader_len(runner.val_dataloader),
                                      self._name(runner, 'val'))
 

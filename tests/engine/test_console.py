@@ -17,7 +17,8 @@ from iabev_plugin.engine.runner import CheckedRunner
 @pytest.fixture(autouse=True)
 def _restore_verbose():
     yield
-    console.set_verbose(True)        # the library default
+    console.set_verbose(True)        # the library defaults
+    console.set_bars(True)
 
 
 class _Toy(BaseModel):
@@ -141,3 +142,15 @@ def test_add_progress_hook_is_idempotent():
     console.add_progress_hook(cfg)
     types_ = [h['type'] for h in cfg.custom_hooks]
     assert types_ == ['iabev.CPUThreadsHook', 'iabev.ConsoleProgressHook']
+
+
+def test_no_bars_when_switched_off(capsys):
+    console.set_verbose(False)
+    console.set_bars(False)              # iabev demo --no-progress
+    hook = console.ConsoleProgressHook(desc='x')
+    runner = types.SimpleNamespace(work_dir='w', max_iters=2, iter=0,
+                                   message_hub=None)
+    hook.before_train(runner)
+    hook.after_train_iter(runner, 0)
+    hook.after_train(runner)
+    assert 'x train' not in capsys.readouterr().err
