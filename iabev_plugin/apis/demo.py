@@ -26,18 +26,23 @@ from iabev_plugin.utils import atomic_write
 
 DEFAULT_CONFIG = 'configs/iabev/iabev_r18_2key_synthetic_cpu.py'
 BASELINE_CONFIG = 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py'
-# the warm start: the baseline config at the demo's warm-start learning rate
-WARM_START_CONFIG = 'configs/demo/bevdepth_r18_warm_start.py'
+# the warm start's config; None: the baseline config (a higher learning rate
+# for it, 4e-3, learned slower on the pre-training world: README, "The demo")
+WARM_START_CONFIG: Optional[str] = None
 DEFAULT_WORLD = dict(num_scenes=10, samples_per_scene=20, image_size=(128, 352),
                      seed=0)
 NUM_PICTURES = 2           # val samples drawn into the work dir
 PICTURE_SCORE_THR = 0.3    # predictions drawn above this score
 # The protocol in miniature (run_demo): sized so that a first run (both worlds
-# rendered, the warm start trained) fits 15 minutes on a 2-core AVX2 CPU in
-# float32; the numbers were set by that budget, not by their results.
+# rendered, the warm start trained) fits 20 minutes and a second run (worlds
+# and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32 even if its
+# step is 1.4x slower than the 0.80 / 0.89 s measured for BEVDepth / IA-BEV
+# on an AVX2-restricted machine (the AMD EPYC: 1.23x on the step
+# benchmark, 1.37x on the whole earlier demo).  Set by that budget, not by
+# results on the demo world's val (README, "The demo").
 PRETRAIN_SEED = 23         # the pre-training world: the demo's, another seed
-WARM_START_ITERS = 200
-FINE_TUNE_ITERS = 150
+WARM_START_ITERS = 500
+FINE_TUNE_ITERS = 120
 
 # Keys printed in the summary table, in this order.
 SUMMARY_KEYS = (
@@ -356,8 +361,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
     ``warm_start_iters`` iterations) is trained on a *pre-training* world
     (the demo world's parameters with seed ``pretrain_seed``, at
     ``pretrain_data_root``, default ``<data_root>_pretrain``) and cached
-    there (``warm_start_config``, default the baseline config at the
-    demo's warm-start learning rate; None: ``baseline_config`` itself);
+    there (``warm_start_config``; None, the default: ``baseline_config``);
     then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
     fine-tune ``iters`` iterations from it on the demo world with the same
     batch and schedule (:func:`iabev_plugin.apis.training.fine_tune_schedule`),

@@ -36,8 +36,8 @@ def add_parser(sub) -> None:
                    help='seed of the pre-training world (its other parameters '
                    'are the demo world\'s)')
     p.add_argument('--warm-start-config', default=WARM_START_CONFIG,
-                   help='the BEVDepth config of the warm start (cached per '
-                   'config digest)')
+                   help='the BEVDepth config of the warm start (default: '
+                   '--baseline-config; the cache is keyed by its digest)')
     p.add_argument('--warm-start-iters', type=int, default=WARM_START_ITERS)
     p.add_argument('--iters', type=int, default=FINE_TUNE_ITERS,
                    help='fine-tuning iterations of each arm')

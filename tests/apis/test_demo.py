@@ -167,15 +167,14 @@ def test_the_protocol_end_to_end_on_tiny_worlds(tmp_path, monkeypatch):
                for g, v in row.items() if g == 'spm_decoders')
 
 
-def test_the_warm_start_config_is_the_baseline_at_another_learning_rate():
-    """configs/demo/: the demo's warm start changes the learning rate of the
-    BEVDepth CPU config and nothing else (model, data, losses are the
-    baseline arm's, so the arms fine-tune a BEVDepth of their own kind)."""
-    from iabev_plugin.utils.config import load_config
-    base = load_config(str(REPO / demo.BASELINE_CONFIG), None, 'w').to_dict()
-    warm = load_config(str(REPO / demo.WARM_START_CONFIG), None,
-                       'w').to_dict()
-    base_lr = base['optim_wrapper']['optimizer'].pop('lr')
-    warm_lr = warm['optim_wrapper']['optimizer'].pop('lr')
-    assert warm_lr == warm.pop('warm_start_lr') and warm_lr != base_lr
-    assert warm == base
+
+def test_a_warm_start_config_of_its_own(tmp_path, recorder):
+    """--warm-start-config: the warm start trains that config, the arms
+    still fine-tune their own from its checkpoint."""
+    calls, _ = recorder
+    _run(tmp_path, warm_start_config=TINY_IABEV)
+    warm, bevdepth, iabev = calls
+    assert warm['config'] == TINY_IABEV
+    assert (bevdepth['config'], iabev['config']) == (TINY_BEVDEPTH,
+                                                     TINY_IABEV)
+    assert bevdepth['load_from'] == iabev['load_from']
