@@ -108,11 +108,14 @@ def label(text: str) -> Iterator[None]:
 
 def progress_bar(total: Optional[int], desc: str, unit: str = 'it',
                  initial: int = 0):
-    """A tqdm bar on stderr: count, elapsed time and estimate."""
+    """A tqdm bar on stderr: count, elapsed time and estimate (redrawn at
+    most every 0.5 s on a terminal, every 30 s into a file or pipe, which
+    keeps every redraw)."""
     from tqdm import tqdm
+    tty = getattr(sys.stderr, 'isatty', lambda: False)()
     return tqdm(total=total, desc=desc, unit=unit, initial=initial,
-                file=sys.stderr, dynamic_ncols=True, mininterval=0.5,
-                leave=True)
+                file=sys.stderr, dynamic_ncols=True,
+                mininterval=0.5 if tty else 30.0, leave=True)
 
 
 def _loss(runner) -> Optional[float]:
@@ -160,6 +163,14 @@ class ConsoleProgressHook(Hook):
         if self._bar is not None:
             self._bar.close()
             self._bar = None
+
+    def close(self) -> None:
+        """End every open bar (a run that raised: the error message then
+        starts a line of its own)."""
+        self._close()
+        pending, self._pending = getattr(self, '_pending', None), None
+        if pending is not None:
+            pending.close()
 
     def before_train(self, runner) -> None:
         self._open(runner, 'train', runner.max_iters, initial=runner.iter)
@@ -212,3 +223,23 @@ def add_progress_hook(cfg: Any) -> None:
                for h in hooks):
         hooks.append(dict(type='iabev.ConsoleProgressHook'))
     cfg.custom_hooks = hooks
+
+
+def close_bars_on_error(runner) -> None:
+    """Wrap ``runner.train / val / test`` so that an exception first ends
+    the open bars of its :class:`ConsoleProgressHook` (mmengine calls no
+    hook then; the bar's line would swallow the start of the error line)."""
+    hooks = [h for h in runner.hooks if isinstance(h, ConsoleProgressHook)]
+    if not hooks:
+        return
+    for name in ('train', 'val', 'test'):
+        method = getattr(runner, name)
+
+        def wrapped(*args, __method=method, **kwargs):
+            try:
+                return __method(*args, **kwargs)
+            except BaseException:
+                for hook in hooks:
+                    hook.close()
+                raise
+        setattr(runner, name, wrapped)

@@ -183,15 +183,18 @@ def build_runner(cfg: Config):
     config (a typo such as ``mid_chanels``) reported as a KeyError naming
     it.  The console shows one progress bar per run and pass
     (:mod:`iabev_plugin.engine.console`)."""
-    from iabev_plugin.engine.console import add_progress_hook
+    from iabev_plugin.engine.console import (add_progress_hook,
+                                             close_bars_on_error)
     from iabev_plugin.engine.runner import CheckedRunner
     from iabev_plugin.utils.validation import check_output_dir
     check_output_dir(cfg.work_dir, 'work dir')
     ensure_guard_hook(cfg)
     add_progress_hook(cfg)
     try:
-        return CheckedRunner.from_cfg(cfg)
+        runner = CheckedRunner.from_cfg(cfg)
     except TypeError as err:
         if any(pattern in str(err) for pattern in _ARGUMENT_ERRORS):
             raise KeyError(f'config: {err}') from err
         raise
+    close_bars_on_error(runner)
+    return runner

@@ -4,7 +4,9 @@ each training run / test pass shows one progress bar; verbose mode gives
 mmengine's full output back."""
 import logging
 import re
+import sys
 import types
+import uuid
 
 import pytest
 import torch
@@ -47,6 +49,9 @@ def _runner(tmp_path, max_iters=3):
         default_hooks=dict(logger=dict(type='LoggerHook', interval=1),
                            checkpoint=None),
         log_processor=dict(by_epoch=False),
+        # a name of its own: mmengine reuses the logger (and the stream it
+        # was made with) of a runner built in the same second
+        experiment_name=f'console_test_{uuid.uuid4().hex}',
         custom_hooks=[dict(type='iabev.ConsoleProgressHook', desc='toy')],
         default_scope='mmengine')))
 
@@ -154,3 +159,25 @@ def test_no_bars_when_switched_off(capsys):
     hook.after_train_iter(runner, 0)
     hook.after_train(runner)
     assert 'x train' not in capsys.readouterr().err
+
+
+def test_a_run_that_raises_ends_its_bar_before_the_error(tmp_path, capsys):
+    """The error line of a failed run starts a line of its own (the CLI's
+    one-line errors are found by their start)."""
+    console.set_verbose(False)
+    runner = _runner(tmp_path, max_iters=5)
+    console.close_bars_on_error(runner)
+    hook = next(h for h in runner.hooks
+                if isinstance(h, console.ConsoleProgressHook))
+
+    def boom(*a, **k):
+        if runner.iter == 2:
+            raise FloatingPointError('loss is nan')
+    runner.model.register_forward_pre_hook(boom)
+    with pytest.raises(FloatingPointError):
+        runner.train()
+    assert hook._bar is None                 # closed, not left open
+    print('iabev train: error: loss is nan', file=sys.stderr)
+    err = capsys.readouterr().err
+    assert any(line.startswith('iabev train: error:')
+               for line in err.splitlines()), err
