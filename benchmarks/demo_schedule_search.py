@@ -8,7 +8,7 @@ world's val; its settings are chosen here on the *pre-training* world
 on its val split, which the demo never evaluates on.
 
     IABEV_CPU_THREADS=1 python benchmarks/demo_schedule_search.py \
-        --config configs/demo/bevdepth_r18_demo_warm_start.py --lr 4e-3 \
+        --config configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py --lr 4e-3 \
         --iters 600 --warmup 50 --tag lr4e-3_600
 
 Timings depend on the load of the machine (recorded with each run, together
