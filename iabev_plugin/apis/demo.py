@@ -26,16 +26,23 @@ from iabev_plugin.utils import atomic_write
 
 DEFAULT_CONFIG = 'configs/iabev/iabev_r18_2key_synthetic_cpu.py'
 BASELINE_CONFIG = 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py'
+# the warm start's config; None: the baseline config (a higher learning rate
+# for it, 4e-3, learned slower on the pre-training world: README, "The demo")
+WARM_START_CONFIG: Optional[str] = None
 DEFAULT_WORLD = dict(num_scenes=10, samples_per_scene=20, image_size=(128, 352),
                      seed=0)
 NUM_PICTURES = 2           # val samples drawn into the work dir
 PICTURE_SCORE_THR = 0.3    # predictions drawn above this score
 # The protocol in miniature (run_demo): sized so that a first run (both worlds
-# rendered, the warm start trained) fits 15 minutes on a 2-core AVX2 CPU in
-# float32; the numbers were set by that budget, not by their results.
+# rendered, the warm start trained) fits 20 minutes and a second run (worlds
+# and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32 even if its
+# step is 1.4x slower than the 0.80 / 0.89 s measured for BEVDepth / IA-BEV
+# on an AVX2-restricted machine (the issue's AMD EPYC: 1.23x on the step
+# benchmark, 1.37x on the whole earlier demo).  Set by that budget, not by
+# results on the demo world's val (README, "The demo").
 PRETRAIN_SEED = 23         # the pre-training world: the demo's, another seed
-WARM_START_ITERS = 200
-FINE_TUNE_ITERS = 150
+WARM_START_ITERS = 500
+FINE_TUNE_ITERS = 120
 
 # Keys printed in the summary table, in this order.
 SUMMARY_KEYS = (
@@ -88,14 +95,15 @@ def ensure_synthetic_dataset(data_root: str, num_scenes: int,
                             image_size, seed)
     version = 'v1.0-trainval'
     if not (root / 'synthetic_world.json').is_file():
-        print(f'[demo] rendering the synthetic world into {root} ...', flush=True)
+        print(f'[demo] rendering the synthetic world (seed {seed}) into '
+              f'{root}', flush=True)
         make_synthetic_world(root, num_scenes=num_scenes,
                              samples_per_scene=samples_per_scene,
                              image_size=tuple(image_size), seed=seed,
                              version=version, progress=progress)
     if not all((root / f'nuscenes_infos_{s}.pkl').is_file()
                for s in ('train', 'val')):
-        print(f'[demo] writing info files into {root} ...', flush=True)
+        print(f'[demo] writing the info files of {root}', flush=True)
         create_nuscenes_infos(root, version, root, progress=progress)
     return root
 
@@ -223,6 +231,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         config, work_dir, data_root, seed=seed, iters=iters,
         load_from=load_from, cfg_options=cfg_options,
         grad_diagnostics_interval=interval)
+    log_file = getattr(runner.logger, 'log_file', None)
     t0 = time.time()
     pictures = _draw_pictures(runner, Path(work_dir), num_pictures) \
         if num_pictures else []
@@ -236,7 +245,7 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         seconds=dict(train=result['train_seconds'],
                      test=result['test_seconds'], pictures=time.time() - t0),
         metrics=result['metrics'],
-        pictures=[str(p) for p in pictures])
+        pictures=[str(p) for p in pictures], log_file=log_file)
     with atomic_write(osp.join(work_dir, 'demo_summary.json')) as f:
         json.dump(summary, f, indent=2)
     return summary
@@ -294,27 +303,45 @@ def warm_start(pretrain_root: str, config: str, iters: int, seed: int,
     print(f'[demo] warm start: {osp.basename(config)}, {iters} iterations on '
           f'{pretrain_root} (once; cached for later runs)', flush=True)
     from iabev_plugin.apis.training import train_then_test
+    from iabev_plugin.engine import console
     # not tested: the demo's budget goes to the two arms
-    _, result = train_then_test(config, str(warm_dir), pretrain_root,
-                                seed=seed, iters=iters,
-                                cfg_options=cfg_options, test=False)
+    with console.label('warm start (BEVDepth)'):
+        _, result = train_then_test(config, str(warm_dir), pretrain_root,
+                                    seed=seed, iters=iters,
+                                    cfg_options=cfg_options, test=False)
     record = dict(key, checkpoint=result['checkpoint'],
                   seconds=dict(train=result['train_seconds']),
                   cpu_threads=result['cpu_threads'])
     with atomic_write(str(record_path)) as f:
         json.dump(record, f, indent=2)
-    return record
+    return dict(record, trained_now=True)
+
+
+def format_comparison(summaries: Sequence[Dict[str, Any]],
+                      keys: Sequence[str] = SUMMARY_KEYS) -> str:
+    """Side-by-side table of several demo runs: how each was trained, then
+    the metrics every run has (``keys`` order)."""
+    names = [s['model'] for s in summaries]
+    lines = ['  ' + ' ' * 24 + ''.join(f'{n:>12}' for n in names)]
+
+    def row(label, values):
+        lines.append(f'  {label:<24}' + ''.join(f'{v:>12}' for v in values))
+
+    row('iterations', [str(s['max_iters']) for s in summaries])
+    row('start', ['scratch' if s.get('load_from') is None else 'warm start'
+                  for s in summaries])
+    row('train / test s', [f"{s['seconds']['train']:.0f} / "
+                           f"{s['seconds']['test']:.0f}" for s in summaries])
+    for key in keys:
+        if all(key in s['metrics'] for s in summaries):
+            row(key, [f"{s['metrics'][key]:.4f}" for s in summaries])
+    return '\n'.join(lines)
 
 
 def print_comparison(summaries: Sequence[Dict[str, Any]],
                      keys: Sequence[str] = SUMMARY_KEYS) -> None:
-    """Side-by-side table of several demo runs."""
-    names = [s['model'] for s in summaries]
-    print('\n  ' + ' ' * 24 + ''.join(f'{n:>12}' for n in names))
-    for key in keys:
-        if all(key in s['metrics'] for s in summaries):
-            row = ''.join(f"{s['metrics'][key]:12.4f}" for s in summaries)
-            print(f'  {key:<24}{row}')
+    """Print :func:`format_comparison`."""
+    print('\n' + format_comparison(summaries, keys))
 
 
 def run_demo(work_dir: str = 'work_dirs/demo',
@@ -327,6 +354,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
              seed: int = DEFAULT_WORLD['seed'],
              compare: bool = False,
              baseline_config: str = BASELINE_CONFIG,
+             warm_start_config: Optional[str] = WARM_START_CONFIG,
              progress: bool = True,
              from_scratch: bool = False,
              pretrain_data_root: Optional[str] = None,
@@ -341,7 +369,8 @@ def run_demo(work_dir: str = 'work_dirs/demo',
     ``warm_start_iters`` iterations) is trained on a *pre-training* world
     (the demo world's parameters with seed ``pretrain_seed``, at
     ``pretrain_data_root``, default ``<data_root>_pretrain``) and cached
-    there; then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
+    there (``warm_start_config``; None, the default: ``baseline_config``);
+    then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
     fine-tune ``iters`` iterations from it on the demo world with the same
     batch and schedule (:func:`iabev_plugin.apis.training.fine_tune_schedule`),
     are evaluated once on its val split and printed side by side; both are
@@ -355,9 +384,12 @@ def run_demo(work_dir: str = 'work_dirs/demo',
 
     # Bad paths fail now, not after minutes of rendering.
     check_output_dir(work_dir, '--work-dir')
+    warm_start_config = warm_start_config or baseline_config
     for cfg_file in (config, baseline_config) \
             if (compare or not from_scratch) else (config,):
         check_input_file(cfg_file, 'config file')
+    if not from_scratch:
+        check_input_file(warm_start_config, 'warm-start config file')
     world = dict(num_scenes=num_scenes, samples_per_scene=samples_per_scene,
                  image_size=image_size)
     worlds = [(data_root, seed, '--data-root')]
@@ -380,6 +412,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
         ensure_synthetic_dataset(root, seed=world_seed, progress=progress,
                                  **world)
     t_data = time.time()
+    from iabev_plugin.engine import console
     protocol = None
     if from_scratch:
         runs = [train_and_evaluate(config, work_dir, data_root, cfg_options)]
@@ -388,37 +421,42 @@ def run_demo(work_dir: str = 'work_dirs/demo',
                 baseline_config, osp.join(work_dir, 'baseline'), data_root,
                 cfg_options))
     else:
-        warm = warm_start(pretrain_data_root, baseline_config,
+        warm = warm_start(pretrain_data_root, warm_start_config,
                           warm_start_iters, train_seed, cfg_options)
         runs = []
-        for name, arm_config in (('bevdepth', baseline_config),
-                                 ('iabev', config)):
-            print(f'[demo] {name}: {iters} iterations from the warm start on '
-                  f'{data_root}', flush=True)
-            runs.append(train_and_evaluate(
-                arm_config, osp.join(work_dir, name), data_root, cfg_options,
-                seed=train_seed, iters=iters, load_from=warm['checkpoint']))
+        for name, shown, arm_config in (('bevdepth', 'BEVDepth', baseline_config),
+                                        ('iabev', 'IA-BEV', config)):
+            print(f'[demo] {shown}: {iters} iterations from the warm start on '
+                  f'{data_root}, then its val split', flush=True)
+            with console.label(shown):
+                runs.append(train_and_evaluate(
+                    arm_config, osp.join(work_dir, name), data_root,
+                    cfg_options, seed=train_seed, iters=iters,
+                    load_from=warm['checkpoint']))
         protocol = dict(
             pretrain_world=dict(world, seed=pretrain_seed,
                                 data_root=pretrain_data_root),
             eval_world=dict(world, seed=seed, data_root=data_root),
-            warm_start=dict(config=baseline_config, iters=warm_start_iters,
+            warm_start=dict(config=warm_start_config, iters=warm_start_iters,
                             checkpoint=warm['checkpoint'],
                             seconds=warm['seconds']),
             iters=iters, seed=train_seed, cfg_options=cfg_options or {})
     total = time.time() - t_start
+    print_comparison(runs)
     for run in runs:
-        start = 'from scratch' if run['load_from'] is None else \
-            'from the warm start'
-        print_summary(f"{run['model']} ({osp.basename(run['config'])}, "
-                      f"{run['max_iters']} iterations {start}, train "
-                      f"{run['seconds']['train']:.0f} s)", run['metrics'])
-        print(f"  pictures: {', '.join(run['pictures'])}")
-    if len(runs) > 1:
-        print_comparison(runs)
-    summary = dict(runs=runs, protocol=protocol,
-                   seconds=dict(data=t_data - t_start, total=total))
-    with atomic_write(osp.join(work_dir, 'demo_runs.json')) as f:
+        print(f"\n  {run['model']}: {run['config']}")
+        if run.get('pictures'):
+            print(f"    pictures: {', '.join(run['pictures'])}")
+        if run.get('log_file'):
+            print(f"    log:      {run['log_file']}")
+    seconds = dict(data=t_data - t_start, total=total)
+    if protocol is not None:
+        seconds['warm_start'] = warm['seconds']['train'] \
+            if warm.get('trained_now') else 0.0
+    summary = dict(runs=runs, protocol=protocol, seconds=seconds)
+    runs_file = osp.join(work_dir, 'demo_runs.json')
+    with atomic_write(runs_file) as f:
         json.dump(summary, f, indent=2)
-    print(f'\n[demo] done in {total:.0f} s (data {t_data - t_start:.0f} s)')
+    print(f'\n[demo] done in {total:.0f} s (worlds and info files '
+          f'{t_data - t_start:.0f} s); summary: {runs_file}')
     return summary

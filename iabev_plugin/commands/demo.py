@@ -5,12 +5,15 @@ import argparse
 
 from iabev_plugin.utils.cli_args import int_in
 from iabev_plugin.utils.config import CfgOptionsAction
+from iabev_plugin.engine.console import (add_verbose_argument, set_bars,
+                                         set_verbose)
 
 
 def add_parser(sub) -> None:
     from iabev_plugin.apis.demo import (BASELINE_CONFIG, DEFAULT_CONFIG,
                                         DEFAULT_WORLD, FINE_TUNE_ITERS,
-                                        PRETRAIN_SEED, WARM_START_ITERS)
+                                        PRETRAIN_SEED, WARM_START_CONFIG,
+                                        WARM_START_ITERS)
     p = sub.add_parser(
         'demo', help='render the synthetic worlds; train a BEVDepth warm start '
         'on one (cached), fine-tune BEVDepth and IA-BEV from it at an equal '
@@ -33,6 +36,9 @@ def add_parser(sub) -> None:
     p.add_argument('--pretrain-seed', type=int_in(0), default=PRETRAIN_SEED,
                    help='seed of the pre-training world (its other parameters '
                    'are the demo world\'s)')
+    p.add_argument('--warm-start-config', default=WARM_START_CONFIG,
+                   help='the BEVDepth config of the warm start (default: '
+                   '--baseline-config; the cache is keyed by its digest)')
     p.add_argument('--warm-start-iters', type=int_in(1), default=WARM_START_ITERS)
     p.add_argument('--iters', type=int_in(1), default=FINE_TUNE_ITERS,
                    help='fine-tuning iterations of each arm')
@@ -44,12 +50,16 @@ def add_parser(sub) -> None:
                    help='with --from-scratch: also train the baseline config '
                    '(same data, seed and --cfg-options; its own schedule) and '
                    'print both side by side')
-    p.add_argument('--no-progress', action='store_true')
+    p.add_argument('--no-progress', action='store_true',
+                   help='no progress bars')
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
+    set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
+    set_bars(not args.no_progress)
     from iabev_plugin.apis import run_demo
     from iabev_plugin.utils.io import check_outputs_apart
     # the runs' folders must not go into a world (nor a world into them)
@@ -61,6 +71,7 @@ def run(args: argparse.Namespace) -> int:
              num_scenes=args.scenes, samples_per_scene=args.samples_per_scene,
              image_size=args.image_size, seed=args.seed,
              compare=args.compare, baseline_config=args.baseline_config,
+             warm_start_config=args.warm_start_config,
              progress=not args.no_progress, from_scratch=args.from_scratch,
              pretrain_data_root=args.pretrain_data_root,
              pretrain_seed=args.pretrain_seed,

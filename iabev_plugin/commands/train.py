@@ -6,6 +6,7 @@ import os.path as osp
 from typing import Optional
 
 from iabev_plugin.utils.config import CfgOptionsAction
+from iabev_plugin.engine.console import add_verbose_argument, set_verbose
 
 
 def add_parser(sub) -> None:
@@ -26,6 +27,7 @@ def add_parser(sub) -> None:
                    help='train in a work dir that holds the checkpoints of '
                    'another config\'s run (they are overwritten); without '
                    'it such a work dir is refused')
+    add_verbose_argument(p)
     p.set_defaults(func=run)
 
 
@@ -83,6 +85,7 @@ def latest_checkpoint(work_dir: str) -> str:
 
 def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401  (registers modules and the safe loader)
+    set_verbose(args.verbose)   # bars; mmengine's dumps to the log file
     from ..engine.distributed import prepare_distributed
     from iabev_plugin.utils.config import (build_runner, check_train_schedule,
                                            load_config)

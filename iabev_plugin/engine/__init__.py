@@ -1,6 +1,7 @@
 """Training-engine glue: mmengine hooks, loops and checkpoint handling."""
 from .checkpoint import (AtomicCheckpointHook, checkpoint_safe_globals,
                          register_safe_checkpoint_loader, safe_torch_load)
+from .console import ConsoleProgressHook
 from .diagnostics import GradientDiagnosticsHook
 from .distributed import (choose_backend, prepare_cpu_distributed,
                           prepare_distributed)
@@ -18,4 +19,5 @@ __all__ = ['AtomicCheckpointHook', 'checkpoint_safe_globals', 'register_safe_che
            'NonFiniteGuardHook', 'NonFiniteLossError', 'CheckedRunner',
            'prepare_cpu_distributed', 'prepare_distributed', 'choose_backend',
            'AutocastOptimWrapper',
-           'GradientDiagnosticsHook', 'CPUThreadsHook', 'BEVVisualizationHook']
+           'GradientDiagnosticsHook', 'CPUThreadsHook', 'BEVVisualizationHook',
+           'ConsoleProgressHook']

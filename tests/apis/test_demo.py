@@ -65,7 +65,8 @@ def recorder(monkeypatch, tmp_path):
 def _run(tmp_path, **kw):
     args = dict(work_dir=str(tmp_path / 'work'),
                 data_root=str(tmp_path / 'world'), config=TINY_IABEV,
-                baseline_config=TINY_BEVDEPTH, warm_start_iters=7, iters=3,
+                baseline_config=TINY_BEVDEPTH, warm_start_config=None,
+                warm_start_iters=7, iters=3,
                 progress=False, **TINY_WORLD)
     args.update(kw)
     return demo.run_demo(**args)
@@ -164,3 +165,16 @@ def test_the_protocol_end_to_end_on_tiny_worlds(tmp_path, monkeypatch):
     per_loss = iabev['grad_diagnostics']['mean_grad_norm']
     assert any(v > 0 for row in per_loss.values()
                for g, v in row.items() if g == 'spm_decoders')
+
+
+
+def test_a_warm_start_config_of_its_own(tmp_path, recorder):
+    """--warm-start-config: the warm start trains that config, the arms
+    still fine-tune their own from its checkpoint."""
+    calls, _ = recorder
+    _run(tmp_path, warm_start_config=TINY_IABEV)
+    warm, bevdepth, iabev = calls
+    assert warm['config'] == TINY_IABEV
+    assert (bevdepth['config'], iabev['config']) == (TINY_BEVDEPTH,
+                                                     TINY_IABEV)
+    assert bevdepth['load_from'] == iabev['load_from']
