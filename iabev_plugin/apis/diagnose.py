@@ -3,6 +3,7 @@ on the val object pixels (:class:`~iabev_plugin.evaluation.stereo_diagnostics.St
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from typing import Any, Dict, Optional
 
 import torch
@@ -12,9 +13,17 @@ def diagnose_stereo(config: str, checkpoint: str, data_root: Optional[str] = Non
                     max_samples: Optional[int] = None,
                     out: Optional[str] = None,
                     cfg_options: Optional[Dict[str, Any]] = None,
-                    progress: bool = True) -> Dict[str, Dict[str, float]]:
+                    progress: bool = True, ann_file: Optional[str] = None,
+                    protocol: Optional[Dict[str, Any]] = None
+                    ) -> Dict[str, Dict[str, float]]:
     """Run the model over the val split (frame T depth only, no boxes) and
-    return the stereo diagnostics per split (all / static / moving)."""
+    return the stereo diagnostics per split (all / static / moving).
+
+    ``ann_file``: an info file (relative to the data root) to read instead
+    of the config's test split, e.g. the held-out train scenes of
+    ``iabev ablate --select`` (``nuscenes_infos_train_holdout_h2.pkl``), so
+    that levers are judged without reading val.  ``protocol``: written into
+    the output JSON as is (how the checkpoint was obtained)."""
     from mmengine.dataset import pseudo_collate
     from mmengine.registry import DefaultScope
     from mmengine.runner import load_checkpoint
@@ -32,6 +41,11 @@ def diagnose_stereo(config: str, checkpoint: str, data_root: Optional[str] = Non
     cfg = load_config(config, cfg_options)
     if data_root is not None:
         set_data_root(cfg, cfg.get('data_root', data_root), data_root)
+    if ann_file is not None:
+        from iabev_plugin.apis.ablate import point_ann_files
+        root = cfg.get('data_root', data_root or '')
+        check_input_file(str(Path(root) / ann_file), '--ann-file')
+        point_ann_files(cfg, root, test=ann_file)
     with DefaultScope.overwrite_default_scope('iabev'):
         model = MODELS.build(cfg.model)
         dataset = DATASETS.build(cfg.test_dataloader.dataset)
@@ -59,5 +73,7 @@ def diagnose_stereo(config: str, checkpoint: str, data_root: Optional[str] = Non
     if out:
         with atomic_write(out) as f:
             json.dump(dict(config=config, checkpoint=checkpoint,
-                           samples=total, splits=result), f, indent=1)
+                           ann_file=ann_file or 'test split of the config',
+                           samples=total, protocol=protocol or {},
+                           splits=result), f, indent=1)
     return result

@@ -16,6 +16,10 @@ def add_parser(sub) -> None:
     p.add_argument('--data-root', default=None)
     p.add_argument('--max-samples', type=int, default=None)
     p.add_argument('--out', default=None, help='JSON of the result')
+    p.add_argument('--ann-file', default=None,
+                   help='info file relative to the data root to diagnose '
+                   'instead of val, e.g. the held-out train scenes '
+                   'nuscenes_infos_train_holdout_h2.pkl of ablate --select')
     p.add_argument('--cfg-options', nargs='+', action=DictAction)
     p.set_defaults(func=run)
 
@@ -24,8 +28,9 @@ def run(args: argparse.Namespace) -> int:
     import iabev_plugin  # noqa: F401
     from iabev_plugin.apis.diagnose import diagnose_stereo
     result = diagnose_stereo(args.config, args.checkpoint, args.data_root,
-                             args.max_samples, args.out, args.cfg_options)
-    keys = ('cells', 'mu_AbsRel', 'range_miss', 'median_sigma', 'mono_AbsRel',
+                             args.max_samples, args.out, args.cfg_options,
+                             ann_file=args.ann_file)
+    keys = ('cells', 'stereo_share', 'mu_AbsRel', 'range_miss', 'median_sigma', 'mono_AbsRel',
             'final_AbsRel', 'unsettled')
     print(f"  {'':<14}" + ''.join(f'{s:>10}' for s in result))
     for key in keys + tuple(k for k in next(iter(result.values()))

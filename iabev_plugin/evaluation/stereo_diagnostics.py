@@ -14,6 +14,10 @@ of the object's GT box in the cell), :class:`StereoDiagnostics` accumulates:
 * ``mono_AbsRel`` / ``final_AbsRel``: the expected depth of the mono logits
   and of the final (fused) logits against ``d``;
 * the median ``sigma`` of the final estimates;
+* ``stereo_share``: the share of cells that got stereo at all (SBL's
+  ``stereo_valid``: not on a zero-baseline image, not masked); ``mu_AbsRel``,
+  ``range_miss``, the settled shares and ``median_sigma`` are taken over
+  those cells only (``stereo_cells``), the mono / final AbsRel over all;
 
 overall and split into ``static`` / ``moving`` objects by the speed of the
 matched GT box (``> moving_speed`` m/s; objects without a GT match are only
@@ -121,6 +125,8 @@ class StereoDiagnostics:
                     speed = vel.float().cpu().norm(dim=1)
                     motion[mine] = (speed[gt_index[mine]]
                                     > self.moving_speed).long()
+        has = stereo.get('stereo_valid')
+        has = torch.ones_like(valid) if has is None else has.cpu().bool()
         for split, sel in (('all', valid), ('static', valid & (motion == 0)),
                            ('moving', valid & (motion == 1))):
             n = int(sel.sum())
@@ -129,14 +135,17 @@ class StereoDiagnostics:
             s = self._sums[split]
             gt = d[sel]
             s['cells'] += n
-            s['mu_AbsRel'] += float(((mu[sel] - gt).abs() / gt).sum())
             s['mono_AbsRel'] += float(((mono[sel] - gt).abs() / gt).sum())
             s['final_AbsRel'] += float(((final[sel] - gt).abs() / gt).sum())
-            s['range_miss'] += float(miss[sel].sum())
-            s['unsettled'] += float((settled[sel] < 0).sum())
+            st = sel & has                      # cells that got stereo
+            s['stereo_cells'] += float(st.sum())
+            gt = d[st]
+            s['mu_AbsRel'] += float(((mu[st] - gt).abs() / gt).sum())
+            s['range_miss'] += float(miss[st].sum())
+            s['unsettled'] += float((settled[st] < 0).sum())
             for r in range(len(stereo['record'])):
-                s[f'settled_round_{r}'] += float((settled[sel] == r).sum())
-            self._sigmas[split].append(sigma[sel])
+                s[f'settled_round_{r}'] += float((settled[st] == r).sum())
+            self._sigmas[split].append(sigma[st])
 
     def compute(self) -> Dict[str, Dict[str, float]]:
         """Per split: the means above, ``cells`` and ``median_sigma``."""
@@ -145,9 +154,18 @@ class StereoDiagnostics:
             s = self._sums.get(split)
             if not s:
                 continue
-            n = s['cells']
-            row = {k: v / n for k, v in s.items() if k != 'cells'}
+            n, ns = s['cells'], s['stereo_cells']
+            row = {}
+            for k, v in s.items():
+                if k in ('cells', 'stereo_cells'):
+                    continue
+                per_all = k in ('mono_AbsRel', 'final_AbsRel')
+                row[k] = v / n if per_all else (v / ns if ns else float('nan'))
             row['cells'] = int(n)
-            row['median_sigma'] = float(torch.cat(self._sigmas[split]).median())
+            row['stereo_cells'] = int(ns)
+            row['stereo_share'] = ns / n
+            sig = torch.cat(self._sigmas[split])
+            row['median_sigma'] = float(sig.median()) if sig.numel() \
+                else float('nan')
             out[split] = row
         return out

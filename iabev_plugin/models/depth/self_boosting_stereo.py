@@ -61,8 +61,9 @@ from iabev_plugin.structures.depth_bins import DEFAULT_DEPTH_BINS, DepthBins
 from iabev_plugin.structures.object_pixels import ObjectPixels
 
 __all__ = ['SelfBoostingStereo', 'SparseMatcher', 'add_stereo_logits',
-           'fuse_stereo',
-           'scatter_object_pixels', 'hypotheses_to_bins']
+           'fuse_stereo', 'round0_hypotheses', 'stereo_baseline',
+           'scatter_object_pixels', 'hypotheses_to_bins',
+           'hypotheses_to_bins_at']
 
 COSTS = ('group_correlation', 'correlation', 'concat')
 SCORES = ('conv', 'correlation')
@@ -76,6 +77,10 @@ FUSIONS = ('product', 'prob_sum', 'logit_sum')
 # where the cost of an output cell is taken (docs/readings.md, "Cost volume"):
 # one sample at the cell centre, or the mean over the stereo cells it covers
 COST_SAMPLINGS = ('centre', 'cell_mean')
+# spacing of round 0's hypotheses over [first, last bin centre]: uniform in
+# depth (the paper's reading) or uniform in inverse depth (equal steps of the
+# image displacement of a match, as plane-sweep MVS spaces its planes)
+HYPOTHESIS_SPACINGS = ('uniform', 'inverse')
 # Cell coordinate that samples zeros (far outside any map): hypotheses that
 # land behind the T-1 camera.
 _OUTSIDE_CELL = -1e6
@@ -150,6 +155,10 @@ def fuse_stereo(mono_logits: Tensor, stereo: Dict[str, Tensor],
     mixed = 0.5 * (mono_at.float().softmax(1) + stereo['stereo_prob'].float())
     fused = torch.log(mixed.clamp_min(torch.finfo(mixed.dtype).tiny))
     delta = (fused.to(mono_logits.dtype) - mono_at)
+    valid = stereo.get('stereo_valid')
+    if valid is not None:
+        # pixels without stereo (zero baseline, masked) keep the mono logits
+        delta = delta * valid[:, None].to(delta.dtype)
     return mono_logits + scatter_object_pixels(delta, objects)
 
 
@@ -178,6 +187,67 @@ def hypotheses_to_bins(prob: Tensor, lo: Tensor, hi: Tensor,
     val = val * inside
     return val / val.sum(1, keepdim=True).clamp_min(_MIN_MASS)
 
+
+
+def hypotheses_to_bins_at(prob: Tensor, hyps: Tensor,
+                          centers: Tensor) -> Tensor:
+    """:func:`hypotheses_to_bins` for any increasing hypotheses.
+
+    Args:
+        prob: (P, L) probabilities at the hypotheses ``hyps``.
+        hyps: (P, L) strictly increasing depths of every pixel.
+        centers: (D,) bin centres.
+
+    Returns:
+        (P, D): ``prob`` linearly interpolated in depth between the two
+        hypotheses around every centre inside ``[hyps[:, 0], hyps[:, -1]]``,
+        zero outside, divided by its sum over the D bins.
+    """
+    num_p, num_l = prob.shape
+    c = centers[None].expand(num_p, -1).contiguous()
+    span = (hyps[:, -1] - hyps[:, 0])[:, None]
+    tol = _RANGE_TOL * span / (num_l - 1)
+    inside = (c >= hyps[:, :1] - tol) & (c <= hyps[:, -1:] + tol)
+    j1 = torch.searchsorted(hyps.contiguous(), c).clamp(1, num_l - 1)
+    j0 = j1 - 1
+    h0, h1 = hyps.gather(1, j0), hyps.gather(1, j1)
+    frac = ((c - h0) / (h1 - h0)).clamp(0, 1).to(prob.dtype)
+    val = prob.gather(1, j0) * (1 - frac) + prob.gather(1, j1) * frac
+    val = val * inside
+    return val / val.sum(1, keepdim=True).clamp_min(_MIN_MASS)
+
+
+def round0_hypotheses(num: int, depth_min: float, depth_max: float,
+                      spacing: str = 'uniform', device=None,
+                      dtype: torch.dtype = torch.float32) -> Tensor:
+    """(num,) increasing round-0 depth hypotheses on ``[depth_min,
+    depth_max]`` (both ends included).
+
+    ``'uniform'``: equal depth steps.  ``'inverse'``: equal steps in 1 /
+    depth, so that consecutive hypotheses move a match by about the same
+    number of pixels (the parallax of a baseline b at depth z is ~ f b / z):
+    near depths, where a 5 m step jumps many stereo cells, get dense
+    hypotheses, far ones sparse.
+    """
+    if spacing not in HYPOTHESIS_SPACINGS:
+        raise ValueError(f'round0_hypotheses: spacing expected one of '
+                         f'{HYPOTHESIS_SPACINGS}, got {spacing!r}')
+    steps = torch.linspace(0, 1, num, device=device, dtype=torch.float64)
+    if spacing == 'uniform':
+        hyps = depth_min + (depth_max - depth_min) * steps
+    else:
+        inv = 1.0 / depth_min + (1.0 / depth_max - 1.0 / depth_min) * steps
+        hyps = 1.0 / inv
+        hyps[0], hyps[-1] = depth_min, depth_max     # exact range ends
+    return hyps.to(dtype)
+
+
+def stereo_baseline(cur2prev_cam: Tensor) -> Tensor:
+    """(B, N, 4, 4) camera T -> camera T-1 -> (B*N,) baseline (m): the norm
+    of the translation between the two camera centres.  Zero where T-1 is T
+    (a scene's first frame repeats its key frame as T-1): there is no
+    parallax and no depth to match, whatever the rotation."""
+    return cur2prev_cam.reshape(-1, 4, 4)[:, :3, 3].norm(dim=1)
 
 class SparseMatcher(nn.Module):
     """Matching network over the sparse cost volume: ``len(channels)`` blocks
@@ -285,6 +355,20 @@ class SelfBoostingStereo(BaseModule):
             into T-1 at the same depth hypotheses (a fronto-parallel patch);
             costs ``(s / s_f)^2`` times the samples of ``'centre'``.  Needs
             the output stride to be a multiple of the stereo stride.
+        hypothesis_spacing: ``'uniform'`` (default, the paper's reading:
+            round 0 uniform in depth) or ``'inverse'`` (uniform in inverse
+            depth, :func:`round0_hypotheses`).  Why: with a 1.6-5 m ego
+            baseline, 12 hypotheses 5 m apart land a median of 2 stereo cells
+            from the true match (issue 20), so round 0 cannot resolve near
+            objects; equal inverse-depth steps give equal image steps.  Later
+            rounds stay uniform in ``mu +- range_sigmas sigma``.
+        min_baseline: images whose camera moved less than this (m) between
+            T-1 and T (:func:`stereo_baseline`, read from the poses, so it
+            holds at inference too) get no stereo: their object pixels keep
+            the mono logits (``stereo_valid`` False, zero stereo logits).
+            Why: a scene's first frame uses T as T-1; a zero baseline has no
+            parallax, every hypothesis warps onto the same pixel and the
+            matcher can only learn noise there.  0 (default) = off.
         init_cfg: mmengine init config.
     """
 
@@ -310,6 +394,8 @@ class SelfBoostingStereo(BaseModule):
                  log_eps: float = 1e-4,
                  sigma_unit: str = 'metre',
                  cost_sampling: str = 'centre',
+                 hypothesis_spacing: str = 'uniform',
+                 min_baseline: float = 0.0,
                  init_cfg: Optional[dict] = None):
         super().__init__(init_cfg=init_cfg)
         bins = DepthBins.of(depth_bins)
@@ -366,6 +452,15 @@ class SelfBoostingStereo(BaseModule):
             raise ValueError(f'SelfBoostingStereo.cost_sampling: expected one '
                              f'of {COST_SAMPLINGS}, got {cost_sampling!r}')
         self.cost_sampling = cost_sampling
+        if hypothesis_spacing not in HYPOTHESIS_SPACINGS:
+            raise ValueError(f'SelfBoostingStereo.hypothesis_spacing: expected '
+                             f'one of {HYPOTHESIS_SPACINGS}, got '
+                             f'{hypothesis_spacing!r}')
+        self.hypothesis_spacing = hypothesis_spacing
+        if not min_baseline >= 0:
+            raise ValueError(f'SelfBoostingStereo.min_baseline: expected >= 0 '
+                             f'(m), got {min_baseline}')
+        self.min_baseline = float(min_baseline)
         centers = bins.centers(dtype=torch.float64)
         self.num_bins = len(centers)
         self.depth_min = float(centers[0])
@@ -494,7 +589,8 @@ class SelfBoostingStereo(BaseModule):
     def forward(self, feat_cur: Tensor, feat_prev: Tensor,
                 cam2img_cur: Tensor, cam2img_prev: Tensor,
                 img_aug_cur: Tensor, img_aug_prev: Tensor,
-                cur2prev_cam: Tensor, objects: ObjectPixels) -> dict:
+                cur2prev_cam: Tensor, objects: ObjectPixels,
+                exclude: Optional[Tensor] = None) -> dict:
         """Stereo depth of the object pixels.
 
         Args:
@@ -506,6 +602,10 @@ class SelfBoostingStereo(BaseModule):
             cur2prev_cam: (B, N, 4, 4) camera n at T -> camera n at T-1.
             objects: object pixels of frame T on the output depth grid
                 (``objects.feat_hw``, ``objects.stride``).
+            exclude: optional (P,) bool, object pixels to give no stereo
+                (e.g. pixels of moving objects in training, where the static
+                world warp is wrong); they keep the mono logits like the
+                pixels of a zero-baseline image (``min_baseline``).
 
         "cur" is the reference frame and "prev" the frame it is matched
         against: T and T-1 by default; ``IABEV(stereo_frames='both')`` also
@@ -518,12 +618,18 @@ class SelfBoostingStereo(BaseModule):
             mono logits at ``objects.pixel_index`` (:func:`add_stereo_logits`);
             ``stereo_prob`` (P, D) the interpolated stereo distribution;
             ``mu``, ``sigma`` (P,) of each pixel's final round (detached);
-            ``final_round`` (P,) int64 round that gave the estimate;
+            ``final_round`` (P,) int64 round that gave the estimate (-1:
+            no stereo); ``stereo_valid`` (P,) bool, pixels that got stereo
+            (the others have zero ``stereo_prob`` and ``stereo_logits``, so
+            every fusion keeps their mono logits);
             ``record``: one dict per round that ran, with ``pixel_index``
             (P_r,) flat into (B*N, H, W), ``object_pixel`` (P_r,) index into
             the P object pixels, ``hypotheses`` (P_r, L_r), ``mu``, ``sigma``
             (P_r,), ``filtered`` (P_r,) bool (sigma < sigma_thr: done) and
-            ``kept`` (= ~filtered: boosted in the next round), all detached.
+            ``kept`` (= ~filtered: boosted in the next round), all detached,
+            and ``log_prob`` (P_r, L_r) the round's log matching
+            distribution *with* its graph (what a loss on the matcher itself,
+            :class:`~iabev_plugin.models.losses.StereoMatchingLoss`, reads).
             With ``rounds=0`` the logits are zero and the record empty.
 
         Runs in float32 (or float64 inputs' dtype) even inside
@@ -535,12 +641,31 @@ class SelfBoostingStereo(BaseModule):
         with torch.autocast(feat_cur.device.type, enabled=False):
             return self._forward(feat_cur.to(dtype), feat_prev.to(dtype),
                                  cam2img_cur, cam2img_prev, img_aug_cur,
-                                 img_aug_prev, cur2prev_cam, objects)
+                                 img_aug_prev, cur2prev_cam, objects, exclude)
+
+    def stereo_valid(self, cur2prev_cam: Tensor, objects: ObjectPixels,
+                     exclude: Optional[Tensor] = None) -> Tensor:
+        """(P,) bool: object pixels that get stereo (a baseline of at least
+        ``min_baseline`` in their image and not ``exclude``d)."""
+        valid = torch.ones(objects.num_pixels, dtype=torch.bool,
+                           device=objects.pixel_index.device)
+        if self.min_baseline > 0:
+            base = stereo_baseline(cur2prev_cam.float())
+            valid &= base[objects.pixel_image()] >= self.min_baseline
+        if exclude is not None:
+            if exclude.dtype != torch.bool or \
+                    tuple(exclude.shape) != (objects.num_pixels,):
+                raise ValueError(f'SelfBoostingStereo: exclude expected a '
+                                 f'({objects.num_pixels},) bool mask, got '
+                                 f'{tuple(exclude.shape)} {exclude.dtype}')
+            valid &= ~exclude.to(valid.device)
+        return valid
 
     def _forward(self, feat_cur: Tensor, feat_prev: Tensor,
                  cam2img_cur: Tensor, cam2img_prev: Tensor,
                  img_aug_cur: Tensor, img_aug_prev: Tensor,
-                 cur2prev_cam: Tensor, objects: ObjectPixels) -> dict:
+                 cur2prev_cam: Tensor, objects: ObjectPixels,
+                 exclude: Optional[Tensor] = None) -> dict:
         stride_s = self._check_inputs(feat_cur, feat_prev, cam2img_cur,
                                       cam2img_prev, img_aug_cur, img_aug_prev,
                                       cur2prev_cam, objects)
@@ -548,6 +673,7 @@ class SelfBoostingStereo(BaseModule):
         device, dtype = feat_cur.device, feat_cur.dtype
         if self.detach_prev:
             feat_prev = feat_prev.detach()
+        valid = self.stereo_valid(cur2prev_cam, objects, exclude)
         if self.rounds == 0 or num_p == 0:
             anchor = self._zero_anchor(feat_cur, feat_prev)
             logits = feat_cur.new_zeros((num_p, num_d)) + anchor
@@ -558,6 +684,16 @@ class SelfBoostingStereo(BaseModule):
                 final_round=torch.full((num_p,), -1, dtype=torch.long,
                                        device=device),
                 record=[])
+        active = valid.nonzero().squeeze(1)
+        if active.numel() == 0:      # no pixel can match: all keep mono
+            anchor = self._zero_anchor(feat_cur, feat_prev)
+            return dict(
+                stereo_logits=feat_cur.new_zeros((num_p, num_d)) + anchor,
+                stereo_prob=feat_cur.new_zeros((num_p, num_d)),
+                mu=feat_cur.new_zeros(num_p), sigma=feat_cur.new_zeros(num_p),
+                final_round=torch.full((num_p,), -1, dtype=torch.long,
+                                       device=device),
+                stereo_valid=valid, record=[])
 
         mats = [m.reshape(-1, 4, 4).to(dtype) for m in (
             cam2img_cur, img_aug_cur, cur2prev_cam, cam2img_prev,
@@ -578,13 +714,20 @@ class SelfBoostingStereo(BaseModule):
         sigma_out = feat_cur.new_zeros(num_p)
         round_out = torch.full((num_p,), -1, dtype=torch.long, device=device)
         record: List[dict] = []
-        active = torch.arange(num_p, device=device)
-        lo = torch.full((num_p,), self.depth_min, device=device, dtype=dtype)
-        hi = torch.full((num_p,), self.depth_max, device=device, dtype=dtype)
+        num_a = active.numel()
+        lo = torch.full((num_a,), self.depth_min, device=device, dtype=dtype)
+        hi = torch.full((num_a,), self.depth_max, device=device, dtype=dtype)
         for r in range(self.rounds):
             num_l = self.num_hypotheses[r]
-            steps = torch.linspace(0, 1, num_l, device=device, dtype=dtype)
-            hyps = lo[:, None] + (hi - lo)[:, None] * steps       # (P_r, L)
+            uniform = r > 0 or self.hypothesis_spacing == 'uniform'
+            if uniform:
+                steps = torch.linspace(0, 1, num_l, device=device, dtype=dtype)
+                hyps = lo[:, None] + (hi - lo)[:, None] * steps   # (P_r, L)
+            else:
+                hyps = round0_hypotheses(
+                    num_l, self.depth_min, self.depth_max,
+                    self.hypothesis_spacing, device, dtype)[None].expand(
+                        active.numel(), num_l)
             cost = self._cell_cost(feat_prev, f_cur[active], uv[active], hyps,
                                    img[active], mats, stride_s)
             logits = self._match_logits(cost, columns[active], objects,
@@ -603,10 +746,14 @@ class SelfBoostingStereo(BaseModule):
                 pixel_index=objects.pixel_index[active],
                 object_pixel=active, hypotheses=hyps.detach(),
                 mu=mu, sigma=sigma, filtered=filtered, kept=~filtered,
-                num_hypotheses=num_l))
+                num_hypotheses=num_l, log_prob=logits.log_softmax(1)))
             target = active[done_idx]
-            binned = hypotheses_to_bins(prob[done_idx], lo[done_idx],
-                                        hi[done_idx], centers)
+            if uniform:
+                binned = hypotheses_to_bins(prob[done_idx], lo[done_idx],
+                                            hi[done_idx], centers)
+            else:
+                binned = hypotheses_to_bins_at(prob[done_idx],
+                                               hyps[done_idx], centers)
             prob_out = prob_out.index_copy(0, target, binned)
             mu_out[target] = mu[done_idx]
             sigma_out[target] = sigma[done_idx]
@@ -625,9 +772,12 @@ class SelfBoostingStereo(BaseModule):
         # no object pixel is left without an estimate: the loop ends either
         # at the last round (all done) or when none is kept
         logits_out = torch.log(prob_out + self.log_eps)
+        if num_a < num_p:
+            # no stereo: zero logits, so the fused depth is the mono one
+            logits_out = logits_out * valid[:, None].to(dtype)
         return dict(stereo_logits=logits_out, stereo_prob=prob_out,
                     mu=mu_out, sigma=sigma_out, final_round=round_out,
-                    record=record)
+                    stereo_valid=valid, record=record)
 
     def _check_inputs(self, feat_cur, feat_prev, cam2img_cur, cam2img_prev,
                       img_aug_cur, img_aug_prev, cur2prev_cam,

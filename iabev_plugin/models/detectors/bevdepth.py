@@ -132,6 +132,17 @@ class BEVDepth(BaseModel):
         mlp_input = build_mlp_input(g.cam2img, g.img_aug, g.cam2lidar, g.bda)
         return self.depth_net(encoded[frame]['feat'], mlp_input)
 
+    def encode_frames(self, imgs: torch.Tensor
+                      ) -> List[Dict[str, torch.Tensor]]:
+        """(B, F, N, 3, H, W) -> per frame (T first), :meth:`encode_image`'s
+        output; one image-encoder call per frame (IA-BEV can encode both
+        frames in one call, :class:`IABEV`'s ``joint_frame_encoding``)."""
+        encoded = []
+        for frame in range(self.num_frames):
+            with self._grad_context(frame):
+                encoded.append(self.encode_image(imgs[:, frame].flatten(0, 1)))
+        return encoded
+
     def _grad_context(self, frame: int):
         no_grad = frame > 0 and self.prev_frame_no_grad
         return torch.set_grad_enabled(torch.is_grad_enabled() and not no_grad)
@@ -155,10 +166,7 @@ class BEVDepth(BaseModel):
                     f"inputs['imgs'] {tuple(imgs.shape)}")
         # Every frame is encoded first: a frame's depth may need another
         # frame's features (temporal stereo of T against T-1).
-        encoded = []
-        for frame in range(self.num_frames):
-            with self._grad_context(frame):
-                encoded.append(self.encode_image(imgs[:, frame].flatten(0, 1)))
+        encoded = self.encode_frames(imgs)
         bevs, depth_out_t = [], None
         for frame in range(self.num_frames):
             geo = geometry.frame(frame)

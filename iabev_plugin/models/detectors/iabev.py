@@ -46,6 +46,25 @@ class IABEV(BEVDepth):
         stereo_fusion: how the mono and stereo depths are "summed"
             (:func:`fuse_stereo`: ``'product'``, ``'prob_sum'`` or
             ``'logit_sum'``; ``docs/readings.md``).
+        stereo_loss: optional :class:`StereoMatchingLoss` config: the
+            matcher's own distribution of every round is supervised by the
+            LiDAR depth of the object pixels (issue 20, lever a; off by
+            default: the paper trains the matcher through the fused depth
+            only, and there it learned constant scores).
+        stereo_moving_speed: in training only, object pixels of objects
+            whose matched GT box moves faster than this (m/s) get no stereo
+            (they keep the mono logits and give no stereo-loss term).  Why:
+            the static-world warp of temporal stereo is wrong for a moving
+            object, so half of the demo world's object cells taught the
+            matcher a wrong match.  Read only in ``self.training``; inference
+            reads no ground truth.  None (default) = off.
+        joint_frame_encoding: encode T and T-1 in one image-encoder call
+            (the frames concatenated on the batch axis), so that both go
+            through the same batch-norm call and their stereo features share
+            one normalisation (separate calls normalise each frame by its
+            own batch statistics in training, a per-frame shift the matcher
+            has to undo).  With ``prev_frame_no_grad`` T-1's outputs are
+            detached.  False (default) = one call per frame.
         stereo_frames: ``'current'`` (stereo for frame T only) or ``'both'``
             (frame T-1 also gets SBL stereo, matched against T under
             ``torch.no_grad()``: no gradient reaches the stereo module or the
@@ -58,8 +77,21 @@ class IABEV(BEVDepth):
     def __init__(self, instance_parser: dict, stereo: Optional[dict] = None,
                  instance_depth_loss: Optional[dict] = None,
                  stereo_fusion: str = 'product', stereo_frames: str = 'current',
+                 stereo_loss: Optional[dict] = None,
+                 stereo_moving_speed: Optional[float] = None,
+                 joint_frame_encoding: bool = False,
                  **kwargs) -> None:
         super().__init__(**kwargs)
+        if (stereo_loss or stereo_moving_speed is not None) and not stereo:
+            raise ValueError('IABEV: stereo_loss / stereo_moving_speed need a '
+                             'stereo config (stereo is None)')
+        if stereo_moving_speed is not None and not stereo_moving_speed >= 0:
+            raise ValueError(f'IABEV.stereo_moving_speed: expected >= 0 m/s '
+                             f'or None, got {stereo_moving_speed}')
+        self.stereo_moving_speed = (None if stereo_moving_speed is None
+                                    else float(stereo_moving_speed))
+        self.joint_frame_encoding = bool(joint_frame_encoding)
+        self.stereo_loss = build_model(stereo_loss) if stereo_loss else None
         if stereo_fusion not in FUSIONS:
             raise ValueError(f'IABEV.stereo_fusion: expected one of {FUSIONS}, '
                              f'got {stereo_fusion!r}')
@@ -88,6 +120,55 @@ class IABEV(BEVDepth):
             raise ValueError('IABEV needs data_samples (their instances_2d)')
         return super().extract_feat(inputs, data_samples)
 
+    def encode_frames(self, imgs: torch.Tensor
+                      ) -> List[Dict[str, torch.Tensor]]:
+        """Per frame, the image encoder's output; with
+        ``joint_frame_encoding`` both frames in one call (one batch-norm
+        call), else :meth:`BEVDepth.encode_frames`."""
+        if not self.joint_frame_encoding or self.num_frames < 2:
+            return super().encode_frames(imgs)
+        b, _, n = imgs.shape[:3]
+        frames = imgs[:, :self.num_frames].transpose(0, 1).flatten(0, 2)
+        out = self.encode_image(frames)                  # (F*B*N, ...)
+        encoded = []
+        for frame in range(self.num_frames):
+            part = {}
+            for key, value in out.items():
+                v = None if value is None else \
+                    value[frame * b * n:(frame + 1) * b * n]
+                if v is not None and frame > 0 and self.prev_frame_no_grad:
+                    v = v.detach()
+                part[key] = v
+            encoded.append(part)
+        return encoded
+
+    def moving_pixels(self, objects, data_samples) -> Optional[torch.Tensor]:
+        """(P,) bool: object pixels of frame T whose matched GT box moves
+        faster than ``stereo_moving_speed`` (training only; None when off or
+        in eval mode, so inference never reads the ground truth)."""
+        if self.stereo_moving_speed is None or not self.training or \
+                objects.num_pixels == 0:
+            return None
+        num_cams = objects.num_images // len(data_samples)
+        obj = objects.object_id
+        gt_index = objects.gt_index[obj]
+        sample = objects.image_index[obj] // num_cams
+        moving = torch.zeros(objects.num_pixels, dtype=torch.bool,
+                             device=gt_index.device)
+        for b, s in enumerate(data_samples):
+            mine = (sample == b) & (gt_index >= 0)
+            if not bool(mine.any()):
+                continue
+            boxes = s.gt_instances_3d.bboxes_3d
+            boxes = getattr(boxes, 'tensor', boxes)
+            if boxes.shape[-1] < 9:
+                raise ValueError(f'IABEV.stereo_moving_speed: GT boxes of '
+                                 f'sample {b} have {boxes.shape[-1]} values, '
+                                 f'expected 9 (with the velocity vx, vy)')
+            speed = boxes[:, 7:9].float().norm(dim=1).to(gt_index.device)
+            moving[mine] = speed[gt_index[mine]] > self.stereo_moving_speed
+        return moving
+
     def frame_depth(self, frame: int, encoded: List[Dict[str, torch.Tensor]],
                     frame_geometry: FrameGeometry, data_samples=None
                     ) -> Dict[str, torch.Tensor]:
@@ -115,9 +196,11 @@ class IABEV(BEVDepth):
             # T-1 against T carries no gradient (BEVStereo's sweep stereo)
             with torch.set_grad_enabled(torch.is_grad_enabled() and
                                         frame == 0):
+                exclude = self.moving_pixels(objects, data_samples) \
+                    if frame == 0 else None
                 stereo = self.stereo(encoded[frame]['stereo_feat'],
                                      encoded[other]['stereo_feat'],
-                                     objects=objects,
+                                     objects=objects, exclude=exclude,
                                      **g.batch.stereo_pair(reference=frame))
             out['stereo'] = stereo
             out['depth_logits'] = fuse_stereo(out['mono_logits'], stereo,
@@ -140,4 +223,10 @@ class IABEV(BEVDepth):
                                             gt_box)
             losses.update({f'{k}_depth' if not k.endswith('depth') else k: v
                            for k, v in inst.items()})
+        if self.stereo_loss is not None and 'stereo' in depth_out:
+            gt_box = torch.stack([s.gt_depth_box for s in data_samples]
+                                 ).flatten(0, 1)
+            losses.update(self.stereo_loss(depth_out['stereo'],
+                                           depth_out['objects'], gt_depth,
+                                           gt_box))
         return losses
