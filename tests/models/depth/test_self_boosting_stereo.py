@@ -639,3 +639,257 @@ def test_cell_mean_runs_with_the_conv_matcher_and_checks_strides():
     coarse = torch.randn(2, CHANNELS, 6, 10)
     with pytest.raises(ValueError, match='multiple of the stereo feature'):
         sbl(coarse, coarse, objects=objects, **geo)
+
+
+# ------------------------------------------- matcher levers (issue 20) --
+from iabev_plugin.models.depth.self_boosting_stereo import (  # noqa: E402
+    fuse_stereo, hypotheses_to_bins_at, round0_hypotheses, stereo_baseline)
+from iabev_plugin.models.losses.stereo_matching_loss import (  # noqa: E402
+    StereoMatchingLoss, stereo_matching_loss, two_hot_targets)
+
+
+def test_inverse_depth_hypotheses_have_equal_inverse_steps():
+    h = round0_hypotheses(32, 2.25, 57.75, 'inverse', dtype=torch.float64)
+    assert float(h[0]) == 2.25 and float(h[-1]) == 57.75
+    inv_steps = torch.diff(1.0 / h)
+    torch.testing.assert_close(inv_steps, inv_steps.mean().expand(31),
+                               rtol=1e-9, atol=1e-12)
+    assert bool((torch.diff(h) > 0).all())
+    # near steps are short, far ones long: 1/2.25 - 1/57.75 over 31 steps
+    step = (1 / 2.25 - 1 / 57.75) / 31
+    assert math.isclose(float(h[1]), 1 / (1 / 2.25 - step), rel_tol=1e-12)
+    u = round0_hypotheses(12, 2.25, 57.75, 'uniform', dtype=torch.float64)
+    torch.testing.assert_close(u, torch.tensor(HYPS0))
+    with pytest.raises(ValueError, match='spacing'):
+        round0_hypotheses(4, 2.0, 5.0, 'log')
+
+
+def test_hypotheses_to_bins_at_any_spacing_against_numpy():
+    g = torch.Generator().manual_seed(3)
+    centers = torch.arange(112, dtype=torch.float64) * 0.5 + 2.25
+    # uniform hypotheses: the same as the uniform interpolation
+    prob = torch.rand(5, 12, generator=g, dtype=torch.float64)
+    lo = torch.tensor([2.25, 5.0, 10.0, 2.25, 30.0], dtype=torch.float64)
+    hi = lo + torch.tensor([55.5, 3.0, 7.3, 1.0, 20.0], dtype=torch.float64)
+    hyps = lo[:, None] + (hi - lo)[:, None] * torch.linspace(
+        0, 1, 12, dtype=torch.float64)
+    torch.testing.assert_close(hypotheses_to_bins_at(prob, hyps, centers),
+                               hypotheses_to_bins(prob, lo, hi, centers))
+    # inverse-depth hypotheses against np.interp (zero outside the range)
+    hyps = round0_hypotheses(32, 2.25, 57.75, 'inverse',
+                             dtype=torch.float64)[None].expand(5, 32)
+    prob = torch.rand(5, 32, generator=g, dtype=torch.float64)
+    got = hypotheses_to_bins_at(prob, hyps, centers)
+    for p in range(5):
+        ref = np.interp(centers.numpy(), hyps[p].numpy(), prob[p].numpy())
+        ref = ref / ref.sum()
+        np.testing.assert_allclose(got[p].numpy(), ref, rtol=1e-10)
+
+
+def _geometry_with_static_camera0():
+    geo = _geometry()
+    m = geo['cur2prev_cam'].clone()
+    m[0, 0] = torch.eye(4)             # camera 0: T-1 is T (first frame)
+    return dict(geo, cur2prev_cam=m)
+
+
+def test_zero_baseline_images_get_no_stereo_and_keep_mono():
+    depths = [9.0, 14.0]
+    feat_cur, feat_prev = _render(depths)
+    objects = _objects(_visible_mask(depths))
+    geo = _geometry_with_static_camera0()
+    base = stereo_baseline(geo['cur2prev_cam'])
+    torch.testing.assert_close(base, torch.tensor(
+        [0.0, float(np.linalg.norm(POSES[1][1]))]))
+    sbl = _correlation_sbl(min_baseline=0.5)
+    out = sbl(feat_cur, feat_prev, objects=objects, **geo)
+    cam = objects.pixel_image()
+    assert torch.equal(out['stereo_valid'], cam == 1)
+    assert torch.equal(out['record'][0]['object_pixel'],
+                       (cam == 1).nonzero().squeeze(1))
+    assert bool((out['final_round'][cam == 0] == -1).all())
+    assert float(out['stereo_logits'][cam == 0].abs().max()) == 0.0
+    assert float(out['stereo_prob'][cam == 0].abs().max()) == 0.0
+    # camera 1 gets what it gets without the switch (correlation scores have
+    # no batch statistics)
+    ref = _correlation_sbl()(feat_cur, feat_prev, objects=objects, **geo)
+    torch.testing.assert_close(out['stereo_logits'][cam == 1],
+                               ref['stereo_logits'][cam == 1])
+    # every fusion keeps the mono logits of the zero-baseline pixels
+    g = torch.Generator().manual_seed(0)
+    mono = torch.randn(2, 112, 12, 20, generator=g)
+    for fusion in ('product', 'prob_sum', 'logit_sum'):
+        fused = fuse_stereo(mono, out, objects, fusion)
+        keep = fused.softmax(1)[0]
+        torch.testing.assert_close(keep, mono.softmax(1)[0])
+        assert not torch.allclose(fused.softmax(1)[1], mono.softmax(1)[1])
+    # off by default: the static camera runs stereo as before
+    assert bool(ref['stereo_valid'].all())
+
+
+def test_exclude_mask_drops_exactly_those_pixels():
+    feat_cur, feat_prev, objects, geo = _random_inputs()
+    g = torch.Generator().manual_seed(1)
+    exclude = torch.rand(objects.num_pixels, generator=g) < 0.3
+    sbl = _correlation_sbl(rounds=2, sigma_thr=0.0)
+    out = sbl(feat_cur, feat_prev, objects=objects, exclude=exclude, **geo)
+    assert torch.equal(out['stereo_valid'], ~exclude)
+    assert torch.equal(out['record'][0]['object_pixel'],
+                       (~exclude).nonzero().squeeze(1))
+    assert float(out['stereo_logits'][exclude].abs().max()) == 0.0
+    ref = sbl(feat_cur, feat_prev, objects=objects, **geo)
+    torch.testing.assert_close(out['stereo_logits'][~exclude],
+                               ref['stereo_logits'][~exclude])
+    with pytest.raises(ValueError, match='exclude'):
+        sbl(feat_cur, feat_prev, objects=objects, exclude=exclude[:-1], **geo)
+    # everything excluded: zero logits, still connected for backward
+    feat_cur.requires_grad_()
+    none = sbl(feat_cur, feat_prev, objects=objects,
+               exclude=torch.ones_like(exclude), **geo)
+    assert none['record'] == [] and not bool(none['stereo_valid'].any())
+    none['stereo_logits'].sum().backward()
+    assert feat_cur.grad is not None and float(feat_cur.grad.abs().sum()) == 0
+
+
+def test_inverse_spacing_resolves_a_near_plane_uniform_does_not():
+    # a near plane half-way between uniform hypotheses 2.25 and 7.3 m: the
+    # uniform round 0 cannot place it, 32 inverse-depth hypotheses can
+    depths = [4.6, 5.2]
+    feat_cur, feat_prev = _render(depths, seed=11)
+    objects = _objects(_visible_mask(depths))
+    true = _true_depth(objects, depths)
+    errs = {}
+    for spacing, num in (('uniform', 12), ('inverse', 32)):
+        out = _correlation_sbl(rounds=1, num_hypotheses=(num,),
+                               hypothesis_spacing=spacing)(
+            feat_cur, feat_prev, objects=objects, **_geometry())
+        errs[spacing] = float(((out['mu'] - true).abs() / true).median())
+        torch.testing.assert_close(out['stereo_prob'].sum(1),
+                                   torch.ones(objects.num_pixels))
+    assert errs['inverse'] < 0.05 < errs['uniform']
+
+
+def test_two_hot_targets_and_matching_loss_by_hand():
+    hyps = torch.tensor([[2.0, 4.0, 6.0], [2.0, 4.0, 6.0], [1.0, 3.0, 9.0]])
+    depth = torch.tensor([5.0, 7.0, 4.5])
+    target, inside = two_hot_targets(depth, hyps)
+    assert inside.tolist() == [True, False, True]
+    torch.testing.assert_close(target, torch.tensor(
+        [[0.0, 0.5, 0.5], [0.0, 0.0, 0.0], [0.0, 0.75, 0.25]]))
+    torch.testing.assert_close((target * hyps).sum(1)[inside], depth[inside])
+    logits = torch.tensor([[0.0, 1.0, 2.0], [1.0, 0.0, 0.0],
+                           [0.5, -1.0, 0.0]], requires_grad=True)
+    lp = logits.log_softmax(1)
+    record = [dict(object_pixel=torch.tensor([0, 1, 2]), hypotheses=hyps,
+                   log_prob=lp)]
+    valid = torch.tensor([True, True, True])
+    loss = stereo_matching_loss(record, depth, valid)
+    lpd = lp.detach()
+    want = (-(0.5 * lpd[0, 1] + 0.5 * lpd[0, 2])
+            - (0.75 * lpd[2, 1] + 0.25 * lpd[2, 2])) / 2
+    torch.testing.assert_close(loss, want)
+    loss.backward()
+    # d CE / d logits = softmax - target on supervised rows, 0 elsewhere
+    grad = (lpd.exp() - target) / 2
+    grad[1] = 0
+    torch.testing.assert_close(logits.grad, grad)
+    # a second round adds its own mean; an invalid pixel gives no term
+    record2 = record + [dict(object_pixel=torch.tensor([0]),
+                             hypotheses=torch.tensor([[4.0, 5.0, 6.0]]),
+                             log_prob=lpd[:1])]
+    loss2 = stereo_matching_loss(record2, depth, valid)
+    torch.testing.assert_close(loss2, want - lpd[0, 1])
+    loss3 = stereo_matching_loss(record2, depth,
+                                 torch.tensor([False, True, True]))
+    torch.testing.assert_close(loss3, -(0.75 * lpd[2, 1] + 0.25 * lpd[2, 2]))
+
+
+def test_matching_loss_gradient_reaches_the_matcher_and_features():
+    feat_cur, feat_prev, objects, geo = _random_inputs()
+    feat_cur.requires_grad_()
+    feat_prev.requires_grad_()
+    sbl = SelfBoostingStereo(in_channels=CHANNELS, num_groups=4,
+                             sigma_thr=0.0, hypothesis_spacing='inverse',
+                             num_hypotheses=(16, 8))
+    out = sbl(feat_cur, feat_prev, objects=objects, **geo)
+    depth = torch.full((objects.num_pixels,), 11.3)
+    loss = stereo_matching_loss(out['record'], depth,
+                                torch.ones(objects.num_pixels,
+                                           dtype=torch.bool))
+    assert float(loss) > 0
+    loss.backward()
+    for name, t in [('feat_cur', feat_cur), ('feat_prev', feat_prev)] + \
+            list(sbl.matcher.named_parameters()):
+        assert t.grad is not None and float(t.grad.abs().sum()) > 0, name
+
+
+def test_matcher_learns_to_match_a_textured_plane():
+    """The learned (conv) matcher, trained only by the matching loss on two
+    textured planes seen from two known poses (a closed-form warp), learns
+    to match: its median sigma and mu error fall on held-out planes at
+    other depths."""
+    torch.manual_seed(0)
+    sbl = SelfBoostingStereo(in_channels=CHANNELS, num_groups=8,
+                             normalize=True, rounds=1, num_hypotheses=(24,),
+                             hypothesis_spacing='inverse', sigma_thr=0.0,
+                             conv_channels=(8, 8))
+    loss_fn_geo = _geometry()
+
+    def batch(depths, seed):
+        feat_cur, feat_prev = _render(depths, seed=seed)
+        objects = _objects(_visible_mask(depths))
+        return feat_cur, feat_prev, objects, _true_depth(objects, depths)
+
+    train = [batch([6.0 + 2.5 * i, 21.0 - 2.0 * i], seed=20 + i)
+             for i in range(4)]
+    test = batch([8.7, 15.4], seed=40)
+
+    def evaluate():
+        sbl.eval()
+        with torch.no_grad():
+            fc, fp, obj, true = test
+            out = sbl(fc, fp, objects=obj, **loss_fn_geo)
+        sbl.train()
+        return (float(out['sigma'].median()),
+                float(((out['mu'] - true).abs() / true).median()))
+
+    sigma0, err0 = evaluate()
+    optim = torch.optim.Adam(sbl.parameters(), lr=1e-2)
+    for step in range(30):
+        fc, fp, obj, true = train[step % len(train)]
+        out = sbl(fc, fp, objects=obj, **loss_fn_geo)
+        loss = stereo_matching_loss(out['record'], true,
+                                    torch.ones_like(true, dtype=torch.bool))
+        optim.zero_grad()
+        loss.backward()
+        optim.step()
+    sigma1, err1 = evaluate()
+    assert sigma1 < 0.5 * sigma0, (sigma0, sigma1)
+    assert err1 < 0.5 * err0 and err1 < 0.1, (err0, err1)
+
+
+def test_stereo_matching_loss_module_reads_the_in_box_lidar_depth():
+    # 1 image, a 2x2 grid at stride 2: object 0 holds cells 0 and 3
+    objects = ObjectPixels(
+        1, (2, 2), 2, pixel_index=torch.tensor([0, 3]),
+        object_id=torch.tensor([0, 0]), image_index=torch.tensor([0]),
+        label=torch.zeros(1).long(), group=torch.zeros(1).long(),
+        box_hw=torch.full((1, 2), 0.5), box=torch.zeros(1, 4),
+        score=torch.ones(1), gt_index=torch.tensor([0]))
+    gt_depth = torch.zeros(1, 4, 4)
+    gt_box = torch.full((1, 4, 4), -1, dtype=torch.long)
+    gt_depth[0, 0, 1], gt_box[0, 0, 1] = 5.0, 0        # cell 0: 5 m, in box
+    gt_depth[0, 3, 3], gt_box[0, 3, 3] = 7.0, 1        # cell 3: other box
+    logits = torch.zeros(2, 3, requires_grad=True)
+    stereo = dict(stereo_logits=torch.zeros(2, 56), record=[dict(
+        object_pixel=torch.tensor([0, 1]),
+        hypotheses=torch.tensor([[2.0, 4.0, 6.0]] * 2),
+        log_prob=logits.log_softmax(1))])
+    loss = StereoMatchingLoss(depth_bins=(2.0, 58.0, 1.0), loss_weight=2.0)(
+        stereo, objects, gt_depth, gt_box)['loss_stereo']
+    # only cell 0 is supervised (cell 3's point belongs to another box)
+    torch.testing.assert_close(loss, torch.tensor(2.0 * math.log(3.0)))
+    empty = dict(stereo_logits=torch.zeros(2, 56, requires_grad=True),
+                 record=[])
+    assert float(StereoMatchingLoss()(empty, objects, gt_depth, gt_box)
+                 ['loss_stereo']) == 0.0

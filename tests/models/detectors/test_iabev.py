@@ -748,3 +748,117 @@ def test_cell_mean_cost_sampling_trains_in_the_detector(tiny_cfg, samples,
     sum(losses.values()).backward()
     assert any(p.grad is not None and float(p.grad.abs().sum()) > 0
                for p in net.stereo.parameters())
+
+
+# ------------------------------------------- matcher levers (issue 20) --
+LEVERS = dict(stereo_loss=dict(type='StereoMatchingLoss',
+                               depth_bins=DEPTH_BINS, loss_weight=1.0),
+              stereo_moving_speed=0.3, joint_frame_encoding=True)
+
+
+def _lever_model(tiny_cfg, **levers):
+    cfg = copy.deepcopy(tiny_cfg.model)
+    cfg.update(levers)
+    cfg.stereo.update(min_baseline=0.5, hypothesis_spacing='inverse',
+                      num_hypotheses=[16, 8], normalize=True)
+    return _build(cfg)
+
+
+def test_moving_mask_drops_exactly_the_moving_pixels_in_training(
+        tiny_cfg, samples, scope):
+    net = _lever_model(tiny_cfg, **LEVERS)
+    net.train()
+    data = _preprocess(net, samples['gt_projection'], True)
+    _, depth_out = _loss_and_depth(net, copy.deepcopy(data))
+    objects = depth_out['objects']
+    # reference: speed of each pixel's GT box, by a loop over objects
+    num_cams = objects.num_images // len(data['data_samples'])
+    want = torch.zeros(objects.num_pixels, dtype=torch.bool)
+    for o in range(objects.num_objects):
+        gi = int(objects.gt_index[o])
+        if gi < 0:
+            continue
+        sample = data['data_samples'][int(objects.image_index[o]) // num_cams]
+        vel = sample.gt_instances_3d.bboxes_3d[gi, 7:9]
+        want[objects.object_id == o] = float(vel.norm()) > 0.3
+    assert 0 < int(want.sum()) < objects.num_pixels
+    assert torch.equal(net.moving_pixels(objects, data['data_samples']), want)
+    valid = depth_out['stereo']['stereo_valid']
+    # every moving pixel has no stereo; the static ones keep it unless their
+    # image has no baseline
+    assert not bool(valid[want].any())
+    assert bool(valid[~want].any())
+    # eval mode: no mask (inference reads no ground truth)
+    net.eval()
+    assert net.moving_pixels(objects, data['data_samples']) is None
+
+
+def test_levers_on_predictions_read_no_ground_truth(tiny_cfg, samples, scope):
+    net = _lever_model(tiny_cfg, **LEVERS)
+    data = _preprocess(net, samples['gt_projection'], False)
+    ref = _predict(net, data)
+    for variant in (_strip_gt(data), _reorder_gt(data)):
+        for got, want in zip(_predict(net, variant), ref):
+            for g, w in zip(got, want):
+                assert torch.equal(g, w)
+
+
+def test_stereo_loss_trains_the_matcher_and_stereo_features(tiny_cfg,
+                                                             samples, scope):
+    net = _lever_model(tiny_cfg, **LEVERS)
+    net.train()
+    data = _preprocess(net, samples['segmentor'], True)
+    losses, depth_out = _loss_and_depth(net, copy.deepcopy(data))
+    assert 'loss_stereo' in losses and float(losses['loss_stereo']) > 0
+    net.zero_grad()
+    losses['loss_stereo'].backward()
+    for name, grad in _grads(net.stereo.matcher).items():
+        assert grad is not None and grad.abs().sum() > 0, name
+    for name, grad in _grads(net.img_neck.stereo_proj).items():
+        assert grad is not None and grad.abs().sum() > 0, name
+    # the stereo loss alone does not touch the depth net or the head
+    for name, p in net.depth_net.named_parameters():
+        assert p.grad is None or float(p.grad.abs().sum()) == 0, name
+    # off by default: no stereo term, stereo on every object pixel
+    plain = _build(tiny_cfg.model)
+    plain.train()
+    losses, out = _loss_and_depth(plain, copy.deepcopy(data))
+    assert 'loss_stereo' not in losses
+    assert bool(out['stereo']['stereo_valid'].all())
+
+
+def test_joint_frame_encoding_is_one_batch_norm_call(tiny_cfg, samples,
+                                                     scope):
+    net = _lever_model(tiny_cfg, joint_frame_encoding=True)
+    data = _preprocess(net, samples['segmentor'], True)
+    imgs = data['inputs']['imgs']
+    b, _, n = imgs.shape[:3]
+    net.train()
+    with torch.no_grad():
+        joint = net.encode_frames(imgs)
+        both = net.encode_image(torch.cat([imgs[:, 0].flatten(0, 1),
+                                           imgs[:, 1].flatten(0, 1)]))
+    for f in range(2):
+        for key in ('feat', 'stereo_feat'):
+            torch.testing.assert_close(
+                joint[f][key], both[key][f * b * n:(f + 1) * b * n])
+    net.joint_frame_encoding = False
+    with torch.no_grad():
+        apart = net.encode_frames(imgs)
+    # in training, separate calls normalise each frame by its own statistics
+    assert not torch.allclose(apart[1]['stereo_feat'], joint[1]['stereo_feat'])
+    # in eval mode (running statistics) both ways agree
+    net.eval()
+    with torch.no_grad():
+        apart = net.encode_frames(imgs)
+        net.joint_frame_encoding = True
+        joint = net.encode_frames(imgs)
+    for f in range(2):
+        torch.testing.assert_close(apart[f]['stereo_feat'],
+                                   joint[f]['stereo_feat'],
+                                   rtol=1e-4, atol=1e-5)
+    # T-1 carries no gradient with prev_frame_no_grad
+    net.train()
+    assert net.prev_frame_no_grad
+    out = net.encode_frames(imgs)
+    assert out[0]['feat'].requires_grad and not out[1]['feat'].requires_grad
