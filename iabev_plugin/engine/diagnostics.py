@@ -160,3 +160,87 @@ def summarize(history: Sequence[dict]) -> Dict[str, object]:
                 mean_clip_factor=sum(r['clip_factor'] for r in history)
                 / len(history),
                 iterations=[r['iter'] for r in history])
+
+
+# the instance-level losses of IA-BEV (InstanceDepthLoss, StereoMatchingLoss)
+INSTANCE_LOSSES = ('loss_abs_depth', 'loss_rel_depth', 'loss_stereo')
+# the dense depth supervision (BEVDepth's BCE on the final depth)
+DEPTH_LOSSES = ('loss_depth',)
+
+
+def _flat_grads(loss: torch.Tensor, params: List[torch.nn.Parameter],
+                retain: bool) -> List[Optional[torch.Tensor]]:
+    return [None if g is None else g.detach().float().reshape(-1)
+            for g in torch.autograd.grad(loss, params, allow_unused=True,
+                                         retain_graph=retain)]
+
+
+def gradient_alignment(losses: Dict[str, torch.Tensor],
+                       groups: 'OrderedDict[str, List[torch.nn.Parameter]]',
+                       instance_keys: Sequence[str] = INSTANCE_LOSSES,
+                       depth_keys: Sequence[str] = DEPTH_LOSSES,
+                       max_norm: Optional[float] = None) -> Dict[str, object]:
+    """How the instance losses' gradients sit against detection's.
+
+    The *detection* gradient is that of the sum of every loss term that is
+    neither an instance loss (``instance_keys``) nor the dense depth loss
+    (``depth_keys``), i.e. the head's heatmap and box losses.  For every
+    module group and every present instance / depth loss ``k``:
+
+    * ``norm[group][name]``: L2 norm of the gradient of ``detection`` and of
+      each ``k`` on that group's parameters;
+    * ``cosine[group][k]``: cosine between the detection gradient and
+      ``k``'s on that group (None where either is zero: the group is not
+      shared);
+
+    plus ``total_norm`` / ``clip_factor`` of the summed loss (what
+    ``clip_grad(max_norm)`` would scale by).  One backward per term.
+    """
+    terms = {k: v for k, v in losses.items() if 'loss' in k and
+             isinstance(v, torch.Tensor) and v.requires_grad}
+    det_keys = [k for k in terms if k not in instance_keys and
+                k not in depth_keys]
+    if not det_keys:
+        raise ValueError('gradient_alignment: no detection loss among '
+                         f'{sorted(terms)}')
+    others = [k for k in terms if k not in det_keys]
+    params = [p for ps in groups.values() for p in ps]
+    bounds, start = {}, 0
+    for g, ps in groups.items():
+        bounds[g] = (start, start + len(ps))
+        start += len(ps)
+    named = OrderedDict(detection=sum(terms[k] for k in det_keys))
+    named.update((k, terms[k]) for k in others)
+    grads = {}
+    keys = list(named)
+    for i, key in enumerate(keys):
+        grads[key] = _flat_grads(named[key], params, i < len(keys) - 1)
+
+    def block(key, a, b):
+        parts = [x for x in grads[key][a:b] if x is not None]
+        return torch.cat(parts) if parts else None
+
+    norm: Dict[str, Dict[str, float]] = {}
+    cosine: Dict[str, Dict[str, Optional[float]]] = {}
+    for g, (a, b) in bounds.items():
+        det = block('detection', a, b)
+        norm[g], cosine[g] = {}, {}
+        for key in keys:
+            v = block(key, a, b)
+            n = 0.0 if v is None else float(v.norm())
+            norm[g][key] = n
+            if key == 'detection':
+                continue
+            dn = 0.0 if det is None else float(det.norm())
+            cosine[g][key] = (None if not n or not dn else
+                              float(torch.dot(det, v)) / (dn * n))
+    total_sq = 0.0
+    for j in range(len(params)):
+        parts = [grads[k][j] for k in keys if grads[k][j] is not None]
+        if parts:
+            total_sq += float(torch.stack(parts).sum(0).pow(2).sum())
+    total = math.sqrt(total_sq)
+    clip = 1.0 if not max_norm or total <= max_norm else \
+        max_norm / (total + 1e-6)
+    return dict(norm=norm, cosine=cosine, detection_terms=det_keys,
+                total_norm=total, clip_factor=clip)

@@ -78,3 +78,53 @@ def test_hook_restores_buffers_and_leaves_no_gradient(tmp_path):
     assert s['iterations'] == [50] and 0 < s['mean_clip_factor'] <= 1
     with pytest.raises(ValueError, match='interval'):
         GradientDiagnosticsHook(interval=0)
+
+
+def test_gradient_alignment_cosines_against_autograd_by_hand():
+    from iabev_plugin.engine.diagnostics import gradient_alignment
+    model = Toy()
+    x = torch.randn(8, 3)
+
+    def losses():
+        f = model.img_backbone(x)
+        return dict(
+            **{'task0.loss_heatmap': model.bbox_head(f).pow(2).mean() * 10,
+               'task0.loss_bbox': model.bbox_head(f).abs().mean()},
+            loss_abs_depth=model.depth_net.decoders(f).pow(2).mean(),
+            # the opposite of the heatmap loss on the backbone: cosine < 0
+            loss_rel_depth=-model.bbox_head(f).pow(2).mean(),
+            loss_depth=model.depth_net.depth_net(f).sum(),
+            num_objects=torch.tensor(3.0))
+
+    groups = module_groups(model)
+    rec = gradient_alignment(losses(), groups, max_norm=1.0)
+    assert rec['detection_terms'] == ['task0.loss_heatmap', 'task0.loss_bbox']
+
+    def grad(key, group):
+        out = losses()
+        loss = (out['task0.loss_heatmap'] + out['task0.loss_bbox']
+                if key == 'detection' else out[key])
+        gs = torch.autograd.grad(loss, groups[group], allow_unused=True)
+        return torch.cat([torch.zeros(p.numel()) if g is None else
+                          g.reshape(-1) for p, g in zip(groups[group], gs)])
+
+    for group in groups:
+        det = grad('detection', group)
+        assert math.isclose(rec['norm'][group]['detection'],
+                            float(det.norm()), rel_tol=1e-5, abs_tol=1e-9)
+        for key in ('loss_abs_depth', 'loss_rel_depth', 'loss_depth'):
+            g = grad(key, group)
+            assert math.isclose(rec['norm'][group][key], float(g.norm()),
+                                rel_tol=1e-5, abs_tol=1e-9)
+            cos = rec['cosine'][group][key]
+            if float(g.norm()) == 0 or float(det.norm()) == 0:
+                assert cos is None, (group, key)
+            else:
+                want = float(torch.dot(det, g) / (det.norm() * g.norm()))
+                assert math.isclose(cos, want, rel_tol=1e-4, abs_tol=1e-6)
+    # the decoders are not shared with the head: no cosine there
+    assert rec['cosine']['spm_decoders']['loss_abs_depth'] is None
+    assert rec['cosine']['bbox_head']['loss_rel_depth'] < -0.5
+    assert rec['clip_factor'] < 1.0
+    with pytest.raises(ValueError, match='no detection loss'):
+        gradient_alignment(dict(loss_depth=losses()['loss_depth']), groups)
