@@ -73,6 +73,11 @@ from iabev_plugin.structures.classes import SPM_GROUPS
 from iabev_plugin.structures.object_pixels import ObjectPixels
 
 DECODER_MODES = ('category', 'parallel', 'shared')
+# where the instance losses' gradient stops (``instance_grad_stop``): nowhere
+# (the paper), at the depth net's input (they shape the depth net and its
+# decoders, not the image backbone / neck) or at the trunk's features (they
+# shape only the decoders and the shared logit conv)
+GRAD_STOPS = ('none', 'input', 'trunk')
 BOX_DIM = 2  # normalised (box h, box w)
 
 
@@ -170,6 +175,19 @@ class StructuralPriorsDepthNet(BaseModule):
         decoder_channels: hidden width of each decoder (``None``: one conv).
         kernel_size: odd k of the decoder conv (3; 1 = per-pixel Linear).
         residual: decoders correct the shared logits, last conv zero-init.
+        instance_grad_stop: ``'none'`` (default, the paper: the instance
+            losses read the object logits of the forward pass), ``'input'``
+            or ``'trunk'`` (:data:`GRAD_STOPS`): the output also holds
+            ``instance_logits``, the same logits recomputed from the detached
+            depth-net input (``'input'``) or detached trunk features
+            (``'trunk'``), for the instance losses to read.  Values are
+            identical; only the gradient's reach differs.  Why: issue 20
+            measured L_abs's gradient on the shared parameters at ~25
+            against ~7 for all detection losses; a stop keeps the instance
+            losses from turning the backbone's update away from detection,
+            while the decoders (their purpose) still learn from them.  Costs
+            one more decoder pass (and with ``'input'`` one more depth-net
+            trunk pass) in training.
 
     ``forward(x (B*N, C_in, H, W), mlp_input (B, N, 27), objects=None)`` ->
     ``dict(depth_logits (B*N, D, H, W), context (B*N, C_ctx, H, W),
@@ -186,8 +204,14 @@ class StructuralPriorsDepthNet(BaseModule):
                  decoder_channels: Optional[int] = None,
                  kernel_size: int = 3,
                  residual: bool = True,
+                 instance_grad_stop: str = 'none',
                  init_cfg: Union[dict, List[dict], None] = None) -> None:
         super().__init__(init_cfg=init_cfg)
+        if instance_grad_stop not in GRAD_STOPS:
+            raise ValueError(f'StructuralPriorsDepthNet.instance_grad_stop: '
+                             f'expected one of {GRAD_STOPS}, got '
+                             f'{instance_grad_stop!r}')
+        self.instance_grad_stop = instance_grad_stop
         if decoder_mode not in DECODER_MODES:
             raise ValueError(f'StructuralPriorsDepthNet.decoder_mode: expected '
                              f'one of {DECODER_MODES}, got {decoder_mode!r}')
@@ -268,6 +292,27 @@ class StructuralPriorsDepthNet(BaseModule):
             objects = ObjectPixels.empty(num_images, (h, w), stride=1,
                                          device=x.device)
         self._check_objects(objects, num_images, (h, w))
+        out = self._decode(feat, shared, objects)
+        out['context'] = trunk['context']
+        if self.instance_grad_stop != 'none' and torch.is_grad_enabled() \
+                and self.decoders is not None:
+            if self.instance_grad_stop == 'input':
+                feat_s = self.depth_net.forward_features(
+                    x.detach(), mlp_input.detach())['depth_feat']
+            else:
+                feat_s = feat.detach()
+            stopped = self._decode(feat_s,
+                                   self.depth_net.depth_logit_conv(feat_s),
+                                   objects)
+            out['instance_logits'] = stopped['depth_logits']
+        return out
+
+    def _decode(self, feat: torch.Tensor, shared: torch.Tensor,
+                objects: ObjectPixels) -> Dict[str, torch.Tensor]:
+        """Depth features (B*N, C, H, W) and shared logits (B*N, D, H, W) ->
+        ``depth_logits`` (the shared logits with the object pixels' decoded
+        logits written in) and ``object_logits`` (P, D)."""
+        num_images, depth_bins, h, w = shared.shape
         pixel_index, object_id = objects.pixel_index, objects.object_id
         group, box_hw = objects.group, objects.box_hw.to(feat.dtype)
         img, pos = pixel_index // (h * w), pixel_index % (h * w)
@@ -275,8 +320,7 @@ class StructuralPriorsDepthNet(BaseModule):
         # slice put the index dimension first)
         shared_obj = shared.flatten(2)[img, :, pos]
         if self.decoders is None:
-            return dict(depth_logits=shared, context=trunk['context'],
-                        object_logits=shared_obj)
+            return dict(depth_logits=shared, object_logits=shared_obj)
 
         nbr_img, nbr_pos, nbr_valid = self._neighbours(
             img, pos, object_id, objects.dense_object_map().view(-1), (h, w))
@@ -311,8 +355,7 @@ class StructuralPriorsDepthNet(BaseModule):
         object_logits = shared_obj + delta if self.residual else delta
         merged = shared.clone()
         merged.view(num_images, depth_bins, h * w)[img, :, pos] = object_logits
-        return dict(depth_logits=merged, context=trunk['context'],
-                    object_logits=object_logits)
+        return dict(depth_logits=merged, object_logits=object_logits)
 
     def _neighbours(self, img: torch.Tensor, pos: torch.Tensor,
                     object_id: torch.Tensor, owner: torch.Tensor,

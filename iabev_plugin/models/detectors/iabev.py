@@ -58,6 +58,12 @@ class IABEV(BEVDepth):
             object, so half of the demo world's object cells taught the
             matcher a wrong match.  Read only in ``self.training``; inference
             reads no ground truth.  None (default) = off.
+        instance_loss_balance: optional :class:`GradientBalance` config:
+            the instance losses' gradient on the depth logits is rescaled to
+            ``ratio`` times that of every loss reading the final depth
+            (detection + depth BCE), instead of the fixed lambdas setting it
+            (issue 20: L_abs's gradient on the depth net was ~3.5x all of
+            detection's).  None (default) = the paper's lambdas alone.
         joint_frame_encoding: encode T and T-1 in one image-encoder call
             (the frames concatenated on the batch axis), so that both go
             through the same batch-norm call and their stereo features share
@@ -80,8 +86,11 @@ class IABEV(BEVDepth):
                  stereo_loss: Optional[dict] = None,
                  stereo_moving_speed: Optional[float] = None,
                  joint_frame_encoding: bool = False,
+                 instance_loss_balance: Optional[dict] = None,
                  **kwargs) -> None:
         super().__init__(**kwargs)
+        self.instance_loss_balance = build_model(instance_loss_balance) \
+            if instance_loss_balance else None
         if (stereo_loss or stereo_moving_speed is not None) and not stereo:
             raise ValueError('IABEV: stereo_loss / stereo_moving_speed need a '
                              'stereo config (stereo is None)')
@@ -185,6 +194,11 @@ class IABEV(BEVDepth):
         out = dict(self.depth_net(encoded[frame]['feat'], mlp_input, objects))
         out['objects'] = objects
         out['mono_logits'] = out['depth_logits']
+        if self.instance_loss_balance is not None and frame == 0:
+            # detection reads its own autograd node of the same values, so
+            # the balance's hook sees detection's gradient alone
+            out['depth_logits'] = out['depth_logits'].view_as(
+                out['depth_logits'])
         with_stereo = self.stereo is not None and (
             frame == 0 or (frame == 1 and self.stereo_frames == 'both'))
         if with_stereo:
@@ -218,9 +232,15 @@ class IABEV(BEVDepth):
         if self.instance_depth_loss is not None:
             gt_box = torch.stack([s.gt_depth_box for s in data_samples]
                                  ).flatten(0, 1)
-            inst = self.instance_depth_loss(depth_out['mono_logits'],
-                                            depth_out['objects'], gt_depth,
-                                            gt_box)
+            # 'instance_logits': the same mono logits with the gradient
+            # stopped where the depth net's instance_grad_stop says
+            inst_in = depth_out.get('instance_logits',
+                                    depth_out['mono_logits'])
+            if self.instance_loss_balance is not None:
+                inst_in = self.instance_loss_balance(
+                    inst_in, depth_out['depth_logits'])
+            inst = self.instance_depth_loss(inst_in, depth_out['objects'],
+                                            gt_depth, gt_box)
             losses.update({f'{k}_depth' if not k.endswith('depth') else k: v
                            for k, v in inst.items()})
         if self.stereo_loss is not None and 'stereo' in depth_out:

@@ -47,7 +47,15 @@ DEFAULT_ABS_WEIGHT = 0.5
 DEFAULT_REL_WEIGHT = 2.0
 # readings of L_rel and of the loss unit (docs/readings.md)
 REL_READINGS = ('as_printed', 'instance_offset')
-UNITS = ('metre', 'bin')
+# the unit of the errors: metres (as printed), depth-bin steps, relative
+# ((d_hat - d) / d_gt: a 1 m error at 50 m weighs what 0.1 m weighs at 5 m)
+# or log depth (log d_hat - log d)
+UNITS = ('metre', 'bin', 'relative', 'log')
+# the penalty of an error r: r^2 (as printed), Huber (quadratic below
+# ``huber_delta``, linear above) or |r|
+PENALTIES = ('square', 'huber', 'l1')
+# floor of a predicted depth before its log (m; bin centres start >= 0.5 m)
+_LOG_MIN_DEPTH = 1e-3
 
 
 def _flat_maps(objects: ObjectPixels, gt_depth: torch.Tensor,
@@ -150,7 +158,8 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
                         depth_bins: Sequence[float] = DEFAULT_DEPTH_BINS,
                         match_gt_box: bool = True,
                         rel_reading: str = 'as_printed',
-                        unit: str = 'metre'
+                        unit: str = 'metre', penalty: str = 'square',
+                        huber_delta: float = 1.0
                         ) -> Tuple[torch.Tensor, torch.Tensor]:
     """Unweighted ``(L_abs, L_rel)`` (module docstring).
 
@@ -167,8 +176,15 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
             ``((d̂_i - D̂_j) - (d_gt_i - D_gt_j))^2`` with ``d̂_i`` the mean
             predicted depth of object i's supervised pixels: depths relative
             to the instance (``docs/readings.md``, "L_rel").
-        unit: ``'metre'`` (squared metres) or ``'bin'`` (squared depth-bin
-            steps: every depth divided by the bin step).
+        unit: ``'metre'`` (errors in metres), ``'bin'`` (in depth-bin
+            steps: every depth divided by the bin step), ``'relative'``
+            (both residuals divided by the object's target ``d_gt_i``: the
+            error ``(d_gt_i - D̂_j) / d_gt_i``, so far objects do not
+            dominate) or ``'log'`` (every depth replaced by its log: the
+            error ``log d_gt_i - log D̂_j``; L_rel's offsets in log depth).
+        penalty: ``'square'`` (r^2, as printed), ``'huber'`` (Huber with
+            ``huber_delta`` in the unit of ``unit``: r^2 / 2 below it, linear
+            above; bounded gradient) or ``'l1'`` (|r|).
 
     Returns:
         Two scalars of dtype ``promote(depth_logits.dtype, float32)``.
@@ -190,6 +206,12 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
     if unit not in UNITS:
         raise ValueError(f'instance_depth_loss.unit: expected one of {UNITS}, '
                          f'got {unit!r}')
+    if penalty not in PENALTIES:
+        raise ValueError(f'instance_depth_loss.penalty: expected one of '
+                         f'{PENALTIES}, got {penalty!r}')
+    if not huber_delta > 0:
+        raise ValueError(f'instance_depth_loss.huber_delta: expected > 0, got '
+                         f'{huber_delta}')
     dtype = torch.promote_types(depth_logits.dtype, torch.float32)
     with torch.autocast(device_type=depth_logits.device.type, enabled=False):
         with torch.no_grad():
@@ -206,22 +228,41 @@ def instance_depth_loss(depth_logits: torch.Tensor, objects: ObjectPixels,
                                         dtype=dtype)
         pred = prob @ centers                                          # D̂ (P,)
         d_gt = target[objects.object_id]
+        scale = None
         if unit == 'bin':
             step = float(depth_bins[2])
             pred, gt, d_gt = pred / step, gt / step, d_gt / step
+        elif unit == 'log':
+            # invalid pixels (gt 0, object target 0) are masked below
+            pred = pred.clamp_min(_LOG_MIN_DEPTH).log()
+            gt = gt.clamp_min(_LOG_MIN_DEPTH).log()
+            d_gt = d_gt.clamp_min(_LOG_MIN_DEPTH).log()
+        elif unit == 'relative':
+            scale = d_gt.clamp_min(_LOG_MIN_DEPTH)
+
+        def cost(r):
+            if scale is not None:
+                r = r / scale
+            if penalty == 'square':
+                return r ** 2
+            if penalty == 'l1':
+                return r.abs()
+            return torch.nn.functional.huber_loss(
+                r, torch.zeros_like(r), reduction='none', delta=huber_delta)
+
         zero = torch.zeros_like(pred)
         denom = count.clamp(min=1).to(dtype)
-        abs_term = torch.where(valid, (d_gt - pred) ** 2, zero)
+        abs_term = torch.where(valid, cost(d_gt - pred), zero)
         if rel_reading == 'as_printed':
-            rel_term = torch.where(valid, ((d_gt - pred) - (d_gt - gt)) ** 2,
+            rel_term = torch.where(valid, cost((d_gt - pred) - (d_gt - gt)),
                                    zero)
         else:
             inst_pred = torch.zeros(objects.num_objects, dtype=dtype,
                                     device=pred.device).index_add(
                 0, objects.object_id, torch.where(valid, pred, zero)) / denom
             rel_term = torch.where(
-                valid, ((inst_pred[objects.object_id] - pred)
-                        - (d_gt - gt)) ** 2, zero)
+                valid, cost((inst_pred[objects.object_id] - pred)
+                            - (d_gt - gt)), zero)
         used = (count > 0).to(dtype)                                  # O'
         num_used = used.sum().clamp(min=1)
         losses = []
@@ -246,7 +287,15 @@ class InstanceDepthLoss(BaseModule):
             any GT box.
         rel_reading: ``'as_printed'`` or ``'instance_offset'``
             (:func:`instance_depth_loss`).
-        unit: ``'metre'`` or ``'bin'`` (:func:`instance_depth_loss`).
+        unit: ``'metre'`` (paper), ``'bin'``, ``'relative'`` or ``'log'``
+            (:func:`instance_depth_loss`).  Why the last two: in metres the
+            squared error of a far object dominates, and L_abs's gradient on
+            the shared depth net was ~25 against ~7 for all detection losses
+            (issue 20).
+        penalty: ``'square'`` (paper), ``'huber'`` or ``'l1'``: a robust
+            penalty bounds the gradient of the large errors of a wrong
+            object depth.
+        huber_delta: the Huber threshold, in the unit of ``unit``.
         init_cfg: mmengine init config (no weights).
 
     ``forward(depth_logits (B*N, D, H, W), objects, gt_depth (B*N, H*s, W*s),
@@ -260,7 +309,8 @@ class InstanceDepthLoss(BaseModule):
                  loss_rel_weight: float = DEFAULT_REL_WEIGHT,
                  match_gt_box: bool = True,
                  rel_reading: str = 'as_printed',
-                 unit: str = 'metre',
+                 unit: str = 'metre', penalty: str = 'square',
+                 huber_delta: float = 1.0,
                  init_cfg: Optional[Union[dict, List[dict]]] = None) -> None:
         super().__init__(init_cfg=init_cfg)
         self.depth_bins = tuple(float(v) for v in depth_bins)
@@ -274,13 +324,20 @@ class InstanceDepthLoss(BaseModule):
                              f'{rel_reading!r} and {unit!r}')
         self.rel_reading = rel_reading
         self.unit = unit
+        if penalty not in PENALTIES or not huber_delta > 0:
+            raise ValueError(f'InstanceDepthLoss: penalty must be one of '
+                             f'{PENALTIES} and huber_delta > 0, got '
+                             f'{penalty!r} and {huber_delta}')
+        self.penalty = penalty
+        self.huber_delta = float(huber_delta)
 
     def forward(self, depth_logits: torch.Tensor, objects: ObjectPixels,
                 gt_depth: torch.Tensor,
                 gt_depth_box: torch.Tensor) -> Dict[str, torch.Tensor]:
         loss_abs, loss_rel = instance_depth_loss(
             depth_logits, objects, gt_depth, gt_depth_box, self.depth_bins,
-            self.match_gt_box, self.rel_reading, self.unit)
+            self.match_gt_box, self.rel_reading, self.unit, self.penalty,
+            self.huber_delta)
         return dict(loss_abs=self.loss_abs_weight * loss_abs,
                     loss_rel=self.loss_rel_weight * loss_rel)
 
@@ -288,4 +345,5 @@ class InstanceDepthLoss(BaseModule):
         return (f'depth_bins={self.depth_bins}, loss_abs_weight='
                 f'{self.loss_abs_weight}, loss_rel_weight='
                 f'{self.loss_rel_weight}, match_gt_box={self.match_gt_box}, '
-                f'rel_reading={self.rel_reading!r}, unit={self.unit!r}')
+                f'rel_reading={self.rel_reading!r}, unit={self.unit!r}, '
+                f'penalty={self.penalty!r}, huber_delta={self.huber_delta}')

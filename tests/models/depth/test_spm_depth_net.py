@@ -393,3 +393,42 @@ def test_gradients_match_dense_reference(mode):
             assert (a is None or not a.any()) and (b is None or not b.any())
             continue
         torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+
+
+# ---------------------------- instance_grad_stop (issue 20, part 2) --
+@pytest.mark.parametrize('stop', ['input', 'trunk'])
+def test_instance_grad_stop_same_values_gradient_stops(stop):
+    net = _spm(instance_grad_stop=stop)
+    ref = _spm()
+    ref.load_state_dict(net.state_dict())
+    x, m = _inputs()
+    x.requires_grad_()
+    objects = _objects()
+    out = net(x, m, objects)
+    want = ref(x, m, objects)
+    # the same values as the forward pass's logits
+    torch.testing.assert_close(out['instance_logits'], out['depth_logits'])
+    torch.testing.assert_close(out['depth_logits'], want['depth_logits'])
+    # a loss on the instance logits reaches the decoders but not the input
+    # (nor, with 'trunk', the depth net's trunk)
+    w = torch.randn(out['instance_logits'].shape)
+    (out['instance_logits'] * w).sum().backward()
+    assert x.grad is None
+    for name, p in net.named_parameters():
+        g = p.grad
+        touched = g is not None and float(g.abs().sum()) > 0
+        if name.startswith('decoders.') and 'conv' in name:
+            assert touched, name
+        if stop == 'trunk' and name.startswith('depth_net.') and \
+                'depth_conv' not in name:
+            assert not touched, name
+    # the ordinary logits still carry the whole gradient
+    net.zero_grad()
+    (out['depth_logits'] * w).sum().backward()
+    assert x.grad is not None and float(x.grad.abs().sum()) > 0
+    # no extra output without gradients, or with the switch off
+    with torch.no_grad():
+        assert 'instance_logits' not in net(x, m, objects)
+    assert 'instance_logits' not in want
+    with pytest.raises(ValueError, match='instance_grad_stop'):
+        _spm(instance_grad_stop='backbone')

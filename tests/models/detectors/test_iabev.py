@@ -862,3 +862,31 @@ def test_joint_frame_encoding_is_one_batch_norm_call(tiny_cfg, samples,
     assert net.prev_frame_no_grad
     out = net.encode_frames(imgs)
     assert out[0]['feat'].requires_grad and not out[1]['feat'].requires_grad
+
+
+@pytest.mark.parametrize('stop', ['input', 'trunk'])
+def test_instance_losses_stopped_at_the_depth_net_spare_the_backbone(
+        tiny_cfg, samples, scope, stop):
+    cfg = copy.deepcopy(tiny_cfg.model)
+    cfg.depth_net.instance_grad_stop = stop
+    cfg.instance_loss_balance = dict(type='GradientBalance', ratio=0.5)
+    net = _build(cfg)
+    net.train()
+    data = _preprocess(net, samples['segmentor'], True)
+    losses = net(**copy.deepcopy(data), mode='loss')
+    inst = losses['loss_abs_depth'] + losses['loss_rel_depth']
+    assert float(inst) > 0
+    inst.backward(retain_graph=True)
+    for name, p in net.named_parameters():
+        if name.startswith(('img_backbone.', 'img_neck.')):
+            assert p.grad is None or float(p.grad.abs().sum()) == 0, name
+    dec = net.depth_net.decoders
+    assert any(float(p.grad.abs().sum()) > 0 for p in dec.parameters()
+               if p.grad is not None)
+    # the whole loss still trains the backbone, and the balance measured
+    # the detection gradient on the depth logits
+    net.zero_grad()
+    sum(v for k, v in losses.items() if 'loss' in k).backward()
+    assert any(float(p.grad.abs().sum()) > 0
+               for p in net.img_backbone.parameters() if p.grad is not None)
+    assert float(net.instance_loss_balance.det_norm) > 0

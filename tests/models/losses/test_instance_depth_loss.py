@@ -63,7 +63,8 @@ def random_case(seed, m=3, h=4, w=5, stride=4, num_obj=7):
 
 
 def loss_by_loop(logits, objects, depth, box, bins, match_gt_box,
-                 rel_reading='as_printed', unit='metre'):
+                 rel_reading='as_printed', unit='metre', penalty='square',
+                 delta=1.0):
     """The paper's equations, object by object, pixel by pixel (float64)."""
     start, stop, step = bins
     d = logits.shape[1]
@@ -97,11 +98,26 @@ def loss_by_loop(logits, objects, depth, box, bins, match_gt_box,
         d_gt = np.mean([v for v in gts
                         if int(math.floor((v - start) / step)) == best])
         gts, preds = np.array(gts), np.array(preds)
+        scale = 1.0
         if unit == 'bin':
             gts, preds, d_gt = gts / step, preds / step, d_gt / step
-        abs_terms.append(np.mean((d_gt - preds) ** 2))
+        elif unit == 'log':
+            gts, preds, d_gt = np.log(gts), np.log(preds), math.log(d_gt)
+        elif unit == 'relative':
+            scale = d_gt
+
+        def pen(r):
+            r = r / scale
+            if penalty == 'square':
+                return r ** 2
+            if penalty == 'l1':
+                return np.abs(r)
+            a = np.abs(r)
+            return np.where(a < delta, 0.5 * r ** 2, delta * (a - 0.5 * delta))
+
+        abs_terms.append(np.mean(pen(d_gt - preds)))
         ref = d_gt if rel_reading == 'as_printed' else preds.mean()
-        rel_terms.append(np.mean(((ref - preds) - (d_gt - gts)) ** 2))
+        rel_terms.append(np.mean(pen((ref - preds) - (d_gt - gts))))
     if not abs_terms:
         return 0.0, 0.0, 0
     return float(np.mean(abs_terms)), float(np.mean(rel_terms)), len(abs_terms)
@@ -303,3 +319,43 @@ def test_as_printed_rel_is_a_per_pixel_error_and_offset_ignores_a_shift():
             assert abs(b - a) > 1.0
     with pytest.raises(ValueError, match='rel_reading'):
         InstanceDepthLoss(BINS, rel_reading='relative')
+
+
+@pytest.mark.parametrize('rel_reading', ['as_printed', 'instance_offset'])
+@pytest.mark.parametrize('unit,penalty', [
+    ('relative', 'square'), ('log', 'square'), ('metre', 'huber'),
+    ('metre', 'l1'), ('relative', 'huber'), ('log', 'l1')])
+def test_error_units_and_penalties_equal_per_object_loop(rel_reading, unit,
+                                                         penalty):
+    objects, logits, depth, box = random_case(6)
+    delta = 0.7 if unit == 'metre' else 0.05
+    loss = InstanceDepthLoss(BINS, rel_reading=rel_reading, unit=unit,
+                             penalty=penalty, huber_delta=delta)
+    got = loss(logits, objects, depth, box)
+    ref_abs, ref_rel, _ = loss_by_loop(logits, objects, depth, box, BINS, True,
+                                       rel_reading, unit, penalty, delta)
+    assert got['loss_abs'].item() == pytest.approx(0.5 * ref_abs, rel=1e-5)
+    assert got['loss_rel'].item() == pytest.approx(2.0 * ref_rel, rel=1e-5)
+
+
+def test_relative_and_robust_errors_bound_the_far_objects_gradient():
+    """In metres squared, a far object's error dominates the gradient; a
+    relative error weighs errors by depth and Huber / L1 bound them."""
+    objects, logits, depth, box = random_case(7)
+    grads = {}
+    for unit, penalty in (('metre', 'square'), ('relative', 'square'),
+                          ('metre', 'huber'), ('metre', 'l1')):
+        x = logits.clone().requires_grad_()
+        out = InstanceDepthLoss(BINS, unit=unit, penalty=penalty)(
+            x, objects, depth, box)
+        (out['loss_abs'] + out['loss_rel']).backward()
+        grads[(unit, penalty)] = float(x.grad.norm())
+    base = grads[('metre', 'square')]
+    for key, g in grads.items():
+        assert g > 0, key
+        if key != ('metre', 'square'):
+            assert g < 0.2 * base, (key, g, base)
+    with pytest.raises(ValueError, match='penalty'):
+        InstanceDepthLoss(BINS, penalty='cauchy')
+    with pytest.raises(ValueError, match='unit'):
+        InstanceDepthLoss(BINS, unit='feet')
