@@ -144,11 +144,62 @@ _COLOURS = ['#888888', '#4c72b0', '#55a868', '#c44e52', '#8172b2', '#ccb974',
             '#64b5cd', '#da8bc3', '#8c8c8c', '#937860', '#dd8452', '#1f77b4']
 
 
+def moving_share_tag(share: Any) -> str:
+    """Folder-name tag of a moving share: the preset's name, or the
+    ``class=share`` pairs of a dict (sorted by class)."""
+    if isinstance(share, str):
+        return share
+    return '-'.join(f'{k}{float(v):g}' for k, v in sorted(dict(share).items()))
+
+
 def world_root(base: str, world: Dict[str, Any]) -> str:
-    """The folder of a world, named by its generation parameters."""
+    """The folder of a world, named by its generation parameters (a world
+    with a ``moving_share`` gets it in the name: ``..._ms-nuscenes-mini``)."""
     h, w = world['image_size']
-    return osp.join(base, f"synthetic_s{world['seed']}_{world['num_scenes']}x"
-                          f"{world['samples_per_scene']}_{h}x{w}")
+    name = (f"synthetic_s{world['seed']}_{world['num_scenes']}x"
+            f"{world['samples_per_scene']}_{h}x{w}")
+    if world.get('moving_share') is not None:
+        name += f"_ms-{moving_share_tag(world['moving_share'])}"
+    return osp.join(base, name)
+
+
+def ensure_moving_share_world(root: str, world: Dict[str, Any],
+                              progress: bool = True) -> None:
+    """Render the world with its ``moving_share`` (a preset name or
+    ``{class: share}``) and write its infos unless they are there; a folder
+    holding a world of other parameters is refused."""
+    from iabev_plugin.datasets.converters import create_nuscenes_infos
+    from iabev_plugin.datasets.synthetic import make_synthetic_world
+    from iabev_plugin.datasets.synthetic.moving_share import \
+        resolve_moving_share
+    from iabev_plugin.utils.validation import read_json
+    meta_path = Path(root) / 'synthetic_world.json'
+    shares = resolve_moving_share(world['moving_share'])
+    version = 'v1.0-trainval'
+    if meta_path.is_file():
+        meta = read_json(meta_path, 'synthetic world file')
+        wanted = dict(seed=world['seed'], num_scenes=world['num_scenes'],
+                      samples_per_scene=world['samples_per_scene'],
+                      image_size=[int(v) for v in world['image_size']],
+                      moving_share=shares)
+        differ = {k: (meta.get(k), v) for k, v in wanted.items()
+                  if not isinstance(meta, dict) or meta.get(k) != v}
+        if differ:
+            raise ValueError(f'{root} holds a synthetic world of other '
+                             f'parameters: {differ}; remove it or pick '
+                             'another --data-dir')
+    else:
+        print(f'[ablate] rendering {root} (moving share '
+              f'{moving_share_tag(world["moving_share"])}) ...', flush=True)
+        make_synthetic_world(root, num_scenes=world['num_scenes'],
+                             samples_per_scene=world['samples_per_scene'],
+                             image_size=tuple(world['image_size']),
+                             seed=world['seed'], version=version,
+                             progress=progress,
+                             moving_share=world['moving_share'])
+    if not all((Path(root) / f'nuscenes_infos_{s}.pkl').is_file()
+               for s in ('train', 'val')):
+        create_nuscenes_infos(root, version, root, progress=progress)
 
 
 # ------------------------------------------------------------------- arms
@@ -640,7 +691,8 @@ def run_ablation(out: Optional[str] = None,
                  cfg_options: Optional[Dict[str, Any]] = None,
                  select: bool = False,
                  holdout_scenes: int = HOLDOUT_SCENES,
-                 progress: bool = True) -> Dict[str, Any]:
+                 progress: bool = True,
+                 moving_share: Any = None) -> Dict[str, Any]:
     """Run the protocol (module docstring); returns what it writes to ``out``.
 
     Args:
@@ -665,6 +717,12 @@ def run_ablation(out: Optional[str] = None,
         select: the selection split (fine-tune on the train scenes minus
             ``holdout_scenes``, evaluate on those; never on val).
         holdout_scenes: held-out train scenes of ``select``.
+        moving_share: the share of moving annotations per class of *both*
+            worlds (each still its own seed): a preset name
+            (``'nuscenes-mini'``) or ``{class: share}``
+            (:mod:`iabev_plugin.datasets.synthetic.moving_share`); recorded
+            in both worlds' parameters and folder names.  None: the worlds'
+            own shares (and the world dicts stay as before).
     """
     from iabev_plugin.apis.demo import ensure_synthetic_dataset
     from iabev_plugin.utils.validation import (check_input_file,
@@ -680,6 +738,13 @@ def run_ablation(out: Optional[str] = None,
     check_output_dir(data_dir, '--data-dir')
     pre = dict(PRETRAIN_WORLD, **(pretrain_world or {}))
     ev = dict(EVAL_WORLD, **(eval_world or {}))
+    if moving_share is not None:
+        from iabev_plugin.datasets.synthetic.moving_share import \
+            resolve_moving_share
+        resolve_moving_share(moving_share, '--moving-share')  # fails early
+        share = moving_share if isinstance(moving_share, str) \
+            else dict(moving_share)
+        pre['moving_share'] = ev['moving_share'] = share
     if (pre['seed'], pre['num_scenes']) == (ev['seed'], ev['num_scenes']):
         raise ValueError('ablate: the pre-training world must differ from the '
                          f'evaluation world (both seed {ev["seed"]})')
@@ -709,6 +774,9 @@ def run_ablation(out: Optional[str] = None,
     _check_protocol(state_path, old, protocol)      # before any rendering
 
     def ensure(root: str, world: Dict[str, Any]) -> None:
+        if world.get('moving_share') is not None:
+            ensure_moving_share_world(root, world, progress)
+            return
         ensure_synthetic_dataset(root, world['num_scenes'],
                                  world['samples_per_scene'],
                                  world['image_size'], world['seed'], progress)

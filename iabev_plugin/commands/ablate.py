@@ -54,6 +54,11 @@ def add_parser(sub) -> None:
     p.add_argument('--holdout-scenes', type=int, default=None,
                    help='train scenes held out by --select (default '
                    f'{HOLDOUT_SCENES}; the last ones by name)')
+    p.add_argument('--moving-share', default=None, metavar='SHARES',
+                   help="share of moving annotations per class of both "
+                   "worlds: a preset ('nuscenes-mini') or CLASS=SHARE pairs, "
+                   "e.g. 'car=0.3,pedestrian=0.77' (default: the worlds' own "
+                   'shares); recorded in the protocol and the world folders')
     p.add_argument('--cfg-options', nargs='+', action=DictAction,
                    help='overrides applied to every arm (e.g. a reading)')
     p.set_defaults(func=run)
@@ -72,6 +77,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f'--holdout-scenes: expected >= 1 held-out train '
                          f'scenes, got {holdout}')
     resolve_arms(args.arms)         # an unknown name fails before anything
+    from iabev_plugin.datasets.synthetic.moving_share import \
+        parse_moving_share
+    share = None if args.moving_share is None else \
+        parse_moving_share(args.moving_share)
     size = tuple(args.image_size)
 
     def world(prefix):
@@ -85,5 +94,6 @@ def run(args: argparse.Namespace) -> int:
                  pretrain_iters=args.pretrain_iters, iters=args.iters,
                  seeds=args.seeds, arms=args.arms,
                  cfg_options=args.cfg_options,
-                 select=args.select, holdout_scenes=holdout)
+                 select=args.select, holdout_scenes=holdout,
+                 moving_share=share)
     return 0

@@ -520,3 +520,47 @@ def test_point_ann_files_on_the_cpu_config(tmp_path):
     cfg.test_evaluator[0]['backend'] = 'devkit'
     with pytest.raises(ValueError, match="test_evaluator: .*devkit"):
         ablate.point_ann_files(cfg, root, fit_file, hold_file)
+
+
+def test_moving_share_reaches_both_worlds_and_the_protocol(tmp_path,
+                                                          recorder):
+    calls, mp = recorder
+    rendered = []
+    mp.setattr(ablate, 'ensure_moving_share_world',
+               lambda root, world, progress=True: rendered.append(
+                   (root, dict(world))))
+    result = _run(tmp_path, arms=['baseline'], moving_share='nuscenes-mini')
+    protocol = result['protocol']
+    for key in ('pretrain_world', 'eval_world'):
+        assert protocol[key]['moving_share'] == 'nuscenes-mini'
+    roots = [r for r, _ in rendered]
+    assert len(roots) == 2 and all(r.endswith('_ms-nuscenes-mini')
+                                   for r in roots)
+    assert {w['seed'] for _, w in rendered} == {0, 23}
+    # every run trains on the moving-share world
+    assert {c['data_root'] for c in calls} == set(roots)
+    # a dict of shares is named by its pairs; a bad share fails first
+    assert ablate.world_root('d', dict(WORLD, seed=1, moving_share=dict(
+        pedestrian=0.5, car=0.3))).endswith('_ms-car0.3-pedestrian0.5')
+    with pytest.raises(ValueError):
+        _run(tmp_path, work='w2', out='f2.json', moving_share='mars')
+    # without it the world dicts are as before (old states still resume)
+    plain = _run(tmp_path, work='w3', out='f3.json', arms=['baseline'])
+    assert 'moving_share' not in plain['protocol']['eval_world']
+
+
+def test_cli_moving_share_flag_is_parsed_and_passed(monkeypatch):
+    import argparse
+    from iabev_plugin.commands import ablate as command
+    seen = {}
+    monkeypatch.setattr(ablate, 'run_ablation',
+                        lambda **kw: seen.update(kw))
+    parser = argparse.ArgumentParser()
+    command.add_parser(parser.add_subparsers())
+    for text, want in (('nuscenes-mini', 'nuscenes-mini'),
+                       ('car=0.3,pedestrian=0.8',
+                        {'car': 0.3, 'pedestrian': 0.8}), (None, None)):
+        argv = ['ablate'] + ([] if text is None else ['--moving-share', text])
+        args = parser.parse_args(argv)
+        assert args.func(args) == 0
+        assert seen['moving_share'] == want
