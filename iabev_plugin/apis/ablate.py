@@ -471,7 +471,7 @@ def _train_and_test(config: str, work_dir: str, data_root: str, seed: int,
         grad_diagnostics_interval=lambda max_iters: grad_interval(max_iters))
     result.update(train_samples=len(runner.train_dataloader.dataset),
                   test_samples=len(runner.test_dataloader.dataset),
-                  readings=_readings(runner.cfg))
+                  readings=_readings(runner.cfg), levers=_levers(runner.cfg))
     return result
 
 
@@ -492,6 +492,30 @@ def _readings(cfg) -> Dict[str, Any]:
         loss_weights=[inst.get('loss_abs_weight'), inst.get('loss_rel_weight')]
         if inst else None,
         overlap=parser.get('overlap', 'box_bottom') if parser else None)
+
+
+def _levers(cfg) -> Dict[str, Any]:
+    """The issue-20 switches a model config uses (all off in the shipped
+    configs but the ``*_matcher`` one; docs/readings.md)."""
+    model = cfg.model
+    stereo = model.get('stereo') or {}
+    inst = model.get('instance_depth_loss') or {}
+    depth = model.get('depth_net') or {}
+    return dict(
+        stereo_loss=(model.get('stereo_loss') or {}).get('loss_weight')
+        if model.get('stereo_loss') else None,
+        stereo_moving_speed=model.get('stereo_moving_speed'),
+        joint_frame_encoding=bool(model.get('joint_frame_encoding', False)),
+        min_baseline=stereo.get('min_baseline', 0.0) if stereo else None,
+        hypothesis_spacing=stereo.get('hypothesis_spacing', 'uniform')
+        if stereo else None,
+        num_hypotheses=list(stereo.get('num_hypotheses', [])) or None,
+        normalize=bool(stereo.get('normalize', False)) if stereo else None,
+        loss_penalty=inst.get('penalty', 'square') if inst else None,
+        instance_grad_stop=depth.get('instance_grad_stop', 'none')
+        if depth.get('type') == 'StructuralPriorsDepthNet' else None,
+        instance_loss_balance=(model.get('instance_loss_balance') or {}
+                               ).get('ratio'))
 
 
 def _checkpoint_exists(path: str) -> bool:

@@ -328,6 +328,18 @@ class ExportableDetector(nn.Module):
                                  f"{sbl.cost_sampling!r}) is not exported; "
                                  "the graph implements 'centre' (one sample "
                                  'per cell)')
+            # issue-20 matcher levers that change inference (stereo_loss,
+            # stereo_moving_speed and joint_frame_encoding do not: training
+            # only / equal in eval mode)
+            if getattr(sbl, 'hypothesis_spacing', 'uniform') != 'uniform':
+                raise ValueError(f"export: SelfBoostingStereo("
+                                 f"hypothesis_spacing="
+                                 f"{sbl.hypothesis_spacing!r}) is not "
+                                 "exported; the graph implements 'uniform'")
+            if getattr(sbl, 'min_baseline', 0.0) > 0:
+                raise ValueError(f'export: SelfBoostingStereo(min_baseline='
+                                 f'{sbl.min_baseline}) is not exported; the '
+                                 'graph runs stereo on every image')
             if getattr(m, 'stereo_frames', 'current') != 'current':
                 raise ValueError(f"export: IABEV(stereo_frames="
                                  f"{m.stereo_frames!r}) is not exported; the "
