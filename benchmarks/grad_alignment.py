@@ -92,7 +92,7 @@ def main() -> None:
         cfg = load_config(CONFIGS[name])
         set_data_root(cfg, cfg.get('data_root', root), root)
         ds_cfg = copy.deepcopy(cfg.train_dataloader.dataset)
-        ds_cfg.ann_file = root.rstrip('/') + '/nuscenes_infos_train_fit_h2.pkl'
+        ds_cfg.ann_file = 'nuscenes_infos_train_fit_h2.pkl'   # data_root's
         with DefaultScope.overwrite_default_scope('iabev'):
             torch.manual_seed(0)
             model = MODELS.build(cfg.model)

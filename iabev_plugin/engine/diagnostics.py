@@ -217,8 +217,13 @@ def gradient_alignment(losses: Dict[str, torch.Tensor],
         grads[key] = _flat_grads(named[key], params, i < len(keys) - 1)
 
     def block(key, a, b):
-        parts = [x for x in grads[key][a:b] if x is not None]
-        return torch.cat(parts) if parts else None
+        """The group's gradient as one vector (zeros for parameters the
+        loss does not reach), None if it reaches none of them."""
+        gs = grads[key][a:b]
+        if all(x is None for x in gs):
+            return None
+        return torch.cat([torch.zeros(p.numel()) if x is None else x
+                          for p, x in zip(params[a:b], gs)])
 
     norm: Dict[str, Dict[str, float]] = {}
     cosine: Dict[str, Dict[str, Optional[float]]] = {}

@@ -96,7 +96,11 @@ def test_gradient_alignment_cosines_against_autograd_by_hand():
             loss_depth=model.depth_net.depth_net(f).sum(),
             num_objects=torch.tensor(3.0))
 
+    # one group whose parameters the losses reach in part (the backbone's
+    # BatchNorm and Linear, the head): vectors must line up with zeros
     groups = module_groups(model)
+    groups['mixed'] = [model.depth_net.decoders.weight,
+                       model.bbox_head.weight]
     rec = gradient_alignment(losses(), groups, max_norm=1.0)
     assert rec['detection_terms'] == ['task0.loss_heatmap', 'task0.loss_bbox']
 
