@@ -33,9 +33,18 @@ import os
 import os.path as osp
 import time
 
+IABEV_CPU = 'configs/iabev/iabev_r18_2key_synthetic_cpu.py'
+# arm -> (config, cfg_options)
 ARMS = {
-    'levers_off': 'configs/iabev/iabev_r18_2key_synthetic_cpu.py',
-    'levers_on': 'configs/iabev/iabev_r18_2key_synthetic_cpu_matcher.py',
+    'levers_off': (IABEV_CPU, None),
+    'levers_on': ('configs/iabev/iabev_r18_2key_synthetic_cpu_matcher.py',
+                  None),
+    # lever a alone: the matcher's own supervision, everything else as
+    # shipped (added after the two runs above, to tell which lever moved
+    # sigma; chosen before its result was seen)
+    'stereo_loss_only': (IABEV_CPU, {'model.stereo_loss': dict(
+        type='StereoMatchingLoss', depth_bins=[2.0, 58.0, 1.0],
+        loss_weight=1.0)}),
 }
 
 
@@ -89,7 +98,7 @@ def main() -> None:
                         iters=args.warm_iters, prepare=fit_only, test=False)
         print(f'[matcher] warm start {time.time() - t0:.0f} s', flush=True)
     for arm in args.arms:
-        config = ARMS[arm]
+        config, options = ARMS[arm]
         run_dir = osp.join(args.work_dir, arm)
         ckpt = osp.join(run_dir, f'iter_{args.iters}.pth')
         train_s = None
@@ -97,13 +106,16 @@ def main() -> None:
             t0 = time.time()
             train_then_test(config, run_dir, root, seed=args.seed,
                             iters=args.iters, load_from=warm_ckpt,
-                            prepare=fit_only, test=False)
+                            cfg_options=options, prepare=fit_only,
+                            test=False)
             train_s = time.time() - t0
             print(f'[matcher] {arm}: {train_s:.0f} s', flush=True)
         out = f'{args.out_prefix}_{arm}.json'
-        rec = dict(protocol, arm=arm, config=config, train_seconds=train_s,
+        rec = dict(protocol, arm=arm, config=config, cfg_options=options,
+                   train_seconds=train_s,
                    checkpoint=ckpt, warm_checkpoint=warm_ckpt)
         result = diagnose_stereo(config, ckpt, data_root=root, out=out,
+                                 cfg_options=options,
                                  ann_file=split['holdout_file'],
                                  protocol=rec, progress=False)
         print(f'[matcher] {arm}: ' + json.dumps(result.get('static'),
