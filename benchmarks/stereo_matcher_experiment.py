@@ -45,6 +45,11 @@ ARMS = {
     'stereo_loss_only': (IABEV_CPU, {'model.stereo_loss': dict(
         type='StereoMatchingLoss', depth_bins=[2.0, 58.0, 1.0],
         loss_weight=1.0)}),
+    # all levers but the training moving mask: does the mask cost the fusion
+    # gain (added after the three runs above, before its result was seen)
+    'levers_on_no_moving_mask': (
+        'configs/iabev/iabev_r18_2key_synthetic_cpu_matcher.py',
+        {'model.stereo_moving_speed': None}),
 }
 
 
