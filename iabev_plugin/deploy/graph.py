@@ -12,6 +12,10 @@ eager                       export graph
 ==========================  ==================================================
 ``BEVDataPreprocessor``     uint8 BGR -> float, channel flip, mean / std, in
                             the graph (the same three ops)
+``DeformConv2dPack``        (``DepthNet(use_dcn=True)``) the eager op itself:
+                            :func:`~iabev_plugin.ops.deform_conv.
+                            deform_conv2d` is ``GridSample`` (bilinear,
+                            zeros) + a grouped ``MatMul`` in ONNX
 ``LSSViewTransformer``      :func:`~iabev_plugin.deploy.geometry.
                             frustum_voxel_index` (adjugate inverse instead of
                             ``linalg.solve``, float64 like eager) and
@@ -90,6 +94,7 @@ from iabev_plugin.models.depth.spm_depth_net import StructuralPriorsDepthNet
 from iabev_plugin.models.detectors import BEVDepth, IABEV
 from iabev_plugin.models.view_transformers import LSSViewTransformer
 from iabev_plugin.ops.bev_pool_export import bev_pool_scatter
+from iabev_plugin.ops.deform_conv import DeformConv2dPack
 from iabev_plugin.ops.homography import MIN_PREV_DEPTH, pixels_to_cells
 from .geometry import frustum_voxel_index, inverse_4x4
 
@@ -303,10 +308,14 @@ class ExportableDetector(nn.Module):
         if type(inner) is not DepthNet:
             raise ValueError(f'export: the shared depth net must be a '
                              f'DepthNet, got {type(inner).__name__}')
-        if not isinstance(inner.depth_conv[4], nn.Identity):
-            raise ValueError('export: DepthNet(use_dcn=True) is not '
-                             'exported yet (the deformable conv of '
-                             'ops/deform_conv.py has no parity test in ONNX)')
+        # depth_conv[4]: identity, or BEVDepth's deformable conv
+        # (use_dcn=True), whose pure-PyTorch op exports as it is (one
+        # GridSample + a grouped MatMul; tests/deploy/test_export_dcn.py)
+        dcn = inner.depth_conv[4]
+        if not isinstance(dcn, (nn.Identity, DeformConv2dPack)):
+            raise ValueError(
+                f'export: DepthNet.depth_conv[4] must be an Identity or a '
+                f'DeformConv2dPack (use_dcn=True), got {type(dcn).__name__}')
         if self.with_stereo:
             sbl = m.stereo
             if not isinstance(sbl, SelfBoostingStereo):
