@@ -22,11 +22,12 @@ from typing import Sequence, Tuple
 import torch
 from torch import Tensor
 
-from iabev_plugin.models.view_transformers.frustum import (
-    feature_pixel_centers, voxel_indices)
+from iabev_plugin.models.view_transformers.frustum import \
+    feature_pixel_centers
 from iabev_plugin.structures.depth_bins import DepthBins
 
-__all__ = ['inverse_4x4', 'frustum_points_export', 'frustum_voxel_index']
+__all__ = ['inverse_4x4', 'frustum_points_export', 'voxel_indices_export',
+           'frustum_voxel_index']
 
 
 # 2x2 minors of the row pairs (0, 1) ("s") and (2, 3) ("c"), columns
@@ -114,6 +115,37 @@ def frustum_points_export(pixels: Tensor, depths: Tensor, cam2img: Tensor,
     return bev[:, :3].transpose(1, 2).reshape(-1, num_d, h, w, 3)
 
 
+def voxel_indices_export(points: Tensor, bev_x: Sequence[float],
+                         bev_y: Sequence[float], bev_z: Sequence[float]
+                         ) -> Tensor:
+    """:func:`~iabev_plugin.models.view_transformers.frustum.voxel_indices`
+    (flat cell ``iy * X + ix`` of points (..., 3), -1 outside) with the grid
+    bounds as tensors of the points' dtype.
+
+    With Python floats, ``torch.export`` records ``points - (-51.2)`` as a
+    float32 scalar tensor cast to the points' float64, so the ONNX graph
+    divided by 0.800000011920929 instead of 0.8: a point within ~2e-7 cells
+    of a boundary then fell into the neighbouring cell in onnxruntime (1 of
+    473088 frustum points in a frame of the R50 nuScenes config, 3.6e-2 on
+    its head outputs with random weights).  Tensors made here in float64
+    hold the same doubles eager's Python floats do, and the subtraction /
+    division / floor are the same IEEE operations in torch and onnxruntime.
+    """
+    def bound(value: float) -> Tensor:
+        return torch.tensor(value, dtype=points.dtype, device=points.device)
+
+    nx = int(round((bev_x[1] - bev_x[0]) / bev_x[2]))
+    ny = int(round((bev_y[1] - bev_y[0]) / bev_y[2]))
+    ix = torch.floor((points[..., 0] - bound(bev_x[0]))
+                     / bound(bev_x[2])).long()
+    iy = torch.floor((points[..., 1] - bound(bev_y[0]))
+                     / bound(bev_y[2])).long()
+    z = points[..., 2]
+    valid = ((ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny)
+             & (z >= bound(bev_z[0])) & (z < bound(bev_z[1])))
+    return torch.where(valid, iy * nx + ix, torch.full_like(ix, -1))
+
+
 def frustum_voxel_index(feat_hw: Tuple[int, int], feat_stride: int,
                         depth_bins: Sequence[float],
                         bev: dict, cam2img: Tensor, img_aug: Tensor,
@@ -138,7 +170,7 @@ def frustum_voxel_index(feat_hw: Tuple[int, int], feat_stride: int,
                                 cam2img.to(dtype).reshape(-1, 4, 4),
                                 img_aug.to(dtype).reshape(-1, 4, 4),
                                 cam2bev.to(dtype).reshape(-1, 4, 4))
-    idx = voxel_indices(pts, bev['x'], bev['y'], bev['z'])
+    idx = voxel_indices_export(pts, bev['x'], bev['y'], bev['z'])
     idx = idx.reshape(batch, num_cams, *idx.shape[1:])
     num_x = int(round((bev['x'][1] - bev['x'][0]) / bev['x'][2]))
     num_y = int(round((bev['y'][1] - bev['y'][0]) / bev['y'][2]))

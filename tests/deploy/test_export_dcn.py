@@ -20,8 +20,10 @@ from mmengine.dataset import pseudo_collate
 
 from iabev_plugin.deploy import ExportableDetector
 from iabev_plugin.deploy.inputs import graph_inputs
+from iabev_plugin.deploy.geometry import voxel_indices_export
 from iabev_plugin.deploy.onnx_export import (PARITY_TARGETS, OrtModel,
                                              compare_outputs, export_onnx)
+from iabev_plugin.models.view_transformers.frustum import voxel_indices
 from iabev_plugin.ops.deform_conv import DeformConv2dPack, deform_conv2d
 from export_helpers import build_tiny_model
 
@@ -259,6 +261,42 @@ def test_tiny_bevdepth_with_dcn_exports_with_parity(tiny_cfgs, val_sets,
     _, plain = _eager_heads(model, wrapper, batch)
     moved = max(float((plain[k] - heads[k]).abs().max()) for k in heads)
     assert moved > 100 * max(worst, 1e-6), (moved, worst)
+
+
+# ------------------------------------------- cells next to a boundary --
+class _VoxelIndex(nn.Module):
+    def __init__(self, bev):
+        super().__init__()
+        self.bev = bev
+
+    def forward(self, points):
+        return voxel_indices_export(points, self.bev['x'], self.bev['y'],
+                                    self.bev['z'])
+
+
+def test_cells_of_points_next_to_a_boundary_in_onnxruntime(tmp_path):
+    """Found by the R50 nuScenes DCN parity run (a frustum point 2e-7 cells
+    from a boundary changed cell in onnxruntime): the exported BEV cell
+    index equals eager's ``voxel_indices`` for float64 points 1e-7 ... 2e-6
+    m on either side of cell boundaries (with float32-rounded bounds,
+    -51.20000076 and 0.80000001, the points within ~1e-6 m flip)."""
+    bev = dict(x=(-51.2, 51.2, 0.8), y=(-51.2, 51.2, 0.8), z=(-5.0, 3.0, 8.0))
+    edges = torch.tensor([-51.2, -50.4, -0.8, 0.0, 0.8, 23.2, 50.4],
+                         dtype=torch.float64)
+    deltas = torch.tensor([-2e-6, -5e-7, -1e-7, 0.0, 1e-7, 5e-7, 2e-6],
+                          dtype=torch.float64)
+    near = (edges[:, None] + deltas[None, :]).reshape(-1)
+    xs, ys = torch.meshgrid(near, near.flip(0), indexing='ij')
+    points = torch.stack([xs, ys, torch.full_like(xs, 0.5)], -1)[None]
+    points = points.expand(2, -1, -1, -1).contiguous()
+    path = str(tmp_path / 'voxel.onnx')
+    torch.onnx.export(_VoxelIndex(bev), (points,), path,
+                      input_names=['points'], output_names=['cell'],
+                      opset_version=OPSET, dynamo=True, verbose=False)
+    ort_cell = OrtModel(path, threads=1)(dict(points=points))['cell']
+    eager = voxel_indices(points, bev['x'], bev['y'], bev['z']).numpy()
+    assert (eager >= 0).mean() > 0.5          # most points are in the grid
+    np.testing.assert_array_equal(ort_cell, eager)
 
 
 # ------------------------------------------------------------ bad input --
