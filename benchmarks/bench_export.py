@@ -246,6 +246,21 @@ def main() -> int:
     before = wait_for_quiet(args.wait_quiet)
     rows = []
     exports = {}
+    record = dict(benchmark='export_latency', threads=args.threads,
+                  repeats=args.repeats, repeats_nus=args.repeats_nus,
+                  models=args.models, torch=torch.__version__,
+                  onnxruntime=onnxruntime.__version__,
+                  python=platform.python_version(),
+                  machine=platform.machine(), cpu=_cpu_name(),
+                  cpu_count=os.cpu_count(),
+                  foreign_cores_before=before, rows=rows, complete=False)
+
+    def write():
+        # after every row: a long run cut short keeps what it measured
+        with atomic_write(args.output) as f:
+            json.dump(record, f, indent=2)
+            f.write('\n')
+
     for name in args.models:
         model, batch, example = build(
             name, nus_world if name == NUS_DCN else args.data_root,
@@ -264,20 +279,12 @@ def main() -> int:
                 f"{k} {v:7.1f} ms" for k, v in r['ms'].items())
                 + f"  (foreign load {r['foreign_cores']:.2f} cores)",
                 flush=True)
+            write()
         del model
     for threads in args.threads:
         print_table([r for r in rows if r['threads'] == threads], threads)
-    record = dict(benchmark='export_latency', threads=args.threads,
-                  repeats=args.repeats, repeats_nus=args.repeats_nus,
-                  torch=torch.__version__,
-                  onnxruntime=onnxruntime.__version__,
-                  python=platform.python_version(),
-                  machine=platform.machine(), cpu=_cpu_name(),
-                  cpu_count=os.cpu_count(),
-                  foreign_cores_before=before, rows=rows)
-    with atomic_write(args.output) as f:
-        json.dump(record, f, indent=2)
-        f.write('\n')
+    record['complete'] = True
+    write()
     print(f'\nwrote {args.output}')
     tmp.cleanup()
     return 0

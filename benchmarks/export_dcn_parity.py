@@ -222,7 +222,19 @@ def main() -> int:
         world = render_world(Path(tmp.name) / 'world')
         print(f'rendered the world in {time.perf_counter() - t0:.0f} s',
               flush=True)
-    rows = [run(name, world, args.threads) for name in args.models]
+    rows = []
+    record = dict(benchmark='export_dcn_parity', threads=args.threads,
+                  world=dict(WORLD, image_size=list(WORLD['image_size'])),
+                  torch=torch.__version__,
+                  onnxruntime=onnxruntime.__version__,
+                  python=platform.python_version(),
+                  machine=platform.machine(), rows=rows, complete=False)
+    for name in args.models:
+        rows.append(run(name, world, args.threads))
+        # after every model: a long run cut short keeps what it measured
+        with atomic_write(args.output) as f:
+            json.dump(record, f, indent=2)
+            f.write('\n')
     print('\n| model | input | head max abs | head max rel | decoded matched '
           '| boxes max abs | scores max abs | passed (<= 1e-3) |')
     print('|---|---|---:|---:|---:|---:|---:|---|')
@@ -233,12 +245,7 @@ def main() -> int:
               f"| {r['head_max_rel']:.2e} | {d['matched_fraction']:.3f} | "
               f"{d['boxes_max_abs']:.2e} | {d['scores_max_abs']:.2e} | "
               f"{r['passed']} |")
-    record = dict(benchmark='export_dcn_parity', threads=args.threads,
-                  world=dict(WORLD, image_size=list(WORLD['image_size'])),
-                  torch=torch.__version__,
-                  onnxruntime=onnxruntime.__version__,
-                  python=platform.python_version(),
-                  machine=platform.machine(), rows=rows)
+    record['complete'] = True
     with atomic_write(args.output) as f:
         json.dump(record, f, indent=2)
         f.write('\n')
