@@ -14,7 +14,7 @@ Models:
   small synthetic world rendered at nuScenes' 1600x900 and resized by the
   config's own test pipeline (``export_dcn_parity.render_world``; rendered
   into a temporary folder unless ``--nus-world`` names one), random weights
-  with ~1 pixel DCN offsets (``export_dcn_parity.build``).
+  with DCN offsets of a few pixels (``export_dcn_parity.build``).
 
 Weights from ``--checkpoint NAME=PATH``, else randomly initialised: latency
 does not depend on the weights, except IA-BEV's SBL, whose second round

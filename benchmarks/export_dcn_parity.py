@@ -14,8 +14,9 @@ nuScenes), 1 val scene of 3 key frames; the first two samples are the
 export example (batch 2: the batch is dynamic), the parity runs on every
 val sample at batch 1.  Weights are random (no checkpoint of these configs
 exists here; ``init_cfg=None`` instead of the ImageNet file), with the
-DCN's ``conv_offset`` given random weights so that the offsets are a pixel
-or so (it is zero-initialised, which would make the DCN a plain conv) and,
+DCN's ``conv_offset`` given random weights so that the offsets are a few
+pixels, fractional (it is zero-initialised, which would make the DCN a plain
+conv; the record has their statistics) and,
 for IA-BEV, the SPM decoders' zero-initialised last convs too.
 
     .venv/bin/python benchmarks/export_dcn_parity.py        # ~10 min on 2 cores
@@ -51,7 +52,7 @@ NUSCENES_IMAGE_SIZE = (900, 1600)
 WORLD = dict(num_scenes=2, num_val_scenes=1, samples_per_scene=3,
              num_cams=6, image_size=NUSCENES_IMAGE_SIZE, seed=0,
              version='v1.0-trainval', lidar_azimuth_bins=360)
-# DCN offsets: conv_offset weights / bias scales (offsets of ~1 pixel)
+# DCN offsets: conv_offset weights / bias scales (offsets of a few pixels)
 OFFSET_WEIGHT_STD = 0.02
 OFFSET_BIAS_STD = 0.7
 # SPM decoders' last conv (zero-initialised) scale, as tests/deploy
