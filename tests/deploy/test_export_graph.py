@@ -17,10 +17,13 @@ from iabev_plugin.structures.camera_geometry import BatchCameraGeometry
 from iabev_plugin.structures.object_pixels import ObjectPixels
 from iabev_plugin.models.depth.spm_depth_net import StructuralPriorsDepthNet
 from iabev_plugin.ops.sparse_conv import SparseSites, SubMConv3d
+from detection_matching import assert_same_detections, task_label_groups
 from export_helpers import build_tiny_model
 
 HEAD_ATOL = 1e-5
 DEPTH_ATOL = 1e-4
+SCORE_ATOL = 1e-6
+BOX_ATOL = 1e-4
 
 
 def _run_both(model, wrapper, samples):
@@ -36,7 +39,10 @@ def _run_both(model, wrapper, samples):
         outs = dict(zip(wrapper.output_names(), wrapper(**inputs)))
         predicted = model(**data, mode='predict')
     hook.remove()
-    return inputs, outs, predicted, captured[0]
+    # the graph runs the same bbox_head module: captured[0] is the graph's
+    # own head output, captured[1] eager predict's
+    assert len(captured) == 2
+    return inputs, outs, predicted, captured[1]
 
 
 def _check_against_eager(model, wrapper, samples):
@@ -48,14 +54,17 @@ def _check_against_eager(model, wrapper, samples):
                                        rtol=0)
     results = postprocess(outs, model.bbox_head, inputs['bda'],
                           wrapper.task_topk)
+    groups = task_label_groups(model.bbox_head)
     for res, sample in zip(results, predicted):
         ref = sample.pred_instances_3d
         assert len(ref.scores_3d) > 0
-        torch.testing.assert_close(res.scores_3d, ref.scores_3d, atol=1e-6,
-                                   rtol=0)
-        torch.testing.assert_close(res.labels_3d, ref.labels_3d)
-        torch.testing.assert_close(res.bboxes_3d, ref.bboxes_3d, atol=1e-4,
-                                   rtol=0)
+        # as sets: the heat maps agree to ~1e-6 (HEAD_ATOL), and candidates
+        # closer than that in score leave top-k in another order on another
+        # CPU (detection_matching's docstring)
+        matched = assert_same_detections(res, ref, score_atol=SCORE_ATOL,
+                                         box_atol=BOX_ATOL,
+                                         label_groups=groups)
+        assert matched >= len(ref.scores_3d) - 2 * len(groups)
 
 
 @pytest.mark.parametrize('max_num', [500, 1500])
