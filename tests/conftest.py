@@ -1,7 +1,20 @@
-"""Shared pytest fixtures of the whole test suite."""
+"""Shared pytest fixtures of the whole test suite.
+
+Threads: ``IABEV_CPU_THREADS=N`` pins torch's intra-op thread count of the
+whole run (the session fixture below), of every module that would otherwise
+drop to one thread (they take ``suite_threads``) and of the training runs'
+``CPUThreadsHook`` (it reads the same variable), so that ``make test`` can
+run the numerics-sensitive tests at 1 and at 2 threads.  Unset, modules of
+tiny tensors run at one thread (faster on shared cores) and the rest at
+torch's default.  The header of the run names the count and the CPU
+capability torch dispatches to (``ATEN_CPU_CAPABILITY`` caps it).
+"""
 from pathlib import Path
 
 import pytest
+import torch
+
+from iabev_plugin.engine.threads import PIN_VARIABLE, pinned_threads
 
 # The tiny synthetic world every dataset / converter / pipeline test uses:
 # one devkit train-split scene and one val-split scene, six cameras.
@@ -29,3 +42,43 @@ def synthetic_infos(synthetic_root, tmp_path_factory) -> dict:
                                   tmp_path_factory.mktemp('synth_infos'),
                                   progress=False)
     return {'root': Path(synthetic_root), **paths}
+
+
+
+def _cpu_line() -> str:
+    pinned = pinned_threads()
+    return (f'torch {torch.__version__}: CPU capability '
+            f'{torch.backends.cpu.get_cpu_capability()}, intra-op threads '
+            + (f'{pinned} ({PIN_VARIABLE})' if pinned is not None else
+               f'{torch.get_num_threads()} (1 in the tiny-tensor modules; '
+               f'{PIN_VARIABLE}=N pins all)'))
+
+
+def pytest_report_header(config):
+    return _cpu_line()
+
+
+def pytest_terminal_summary(terminalreporter):
+    # the suite runs with -q (no header): say which CPU path was tested
+    terminalreporter.write_line(_cpu_line())
+
+
+@pytest.fixture(scope='session', autouse=True)
+def _pinned_threads():
+    """``IABEV_CPU_THREADS=N`` sets torch's count for the whole run."""
+    pinned = pinned_threads()
+    if pinned is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(pinned)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope='session')
+def suite_threads() -> int:
+    """Intra-op threads of the modules of tiny tensors: one (more only spin
+    on shared cores), or the count pinned by ``IABEV_CPU_THREADS``."""
+    pinned = pinned_threads()
+    return 1 if pinned is None else pinned

@@ -24,9 +24,9 @@ def tiny_env(synthetic_infos):
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread_and_env(tiny_env):
+def one_thread_and_env(tiny_env, suite_threads):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     with pytest.MonkeyPatch.context() as mp:
         for key, value in tiny_env.items():
             mp.setenv(key, value)

@@ -5,9 +5,17 @@ from types import SimpleNamespace
 import pytest
 import torch
 
-from iabev_plugin.engine.threads import (CPUThreadsHook, _read_proc_stat,
-                                         _read_self_stat, choose_threads,
-                                         others_busy_cores)
+from iabev_plugin.engine.threads import (PIN_VARIABLE, CPUThreadsHook,
+                                         _read_proc_stat, _read_self_stat,
+                                         choose_threads, others_busy_cores)
+
+
+@pytest.fixture(autouse=True)
+def _unpinned(monkeypatch):
+    """These tests drive the load measurement: a suite run with the count
+    pinned (``IABEV_CPU_THREADS=N make test`` / the numerics passes) would
+    bypass it; the pin itself is tested with its own setenv below."""
+    monkeypatch.delenv(PIN_VARIABLE, raising=False)
 
 
 def test_reads_proc_stat_format(tmp_path):

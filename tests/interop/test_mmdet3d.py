@@ -67,9 +67,9 @@ NUM_STEPS, LR = 6, 5e-3
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

@@ -308,9 +308,9 @@ def make_batch(seed=0):
 
 # ------------------------------------------------------------------- tests --
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

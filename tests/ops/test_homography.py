@@ -14,11 +14,11 @@ from iabev_plugin.ops.homography import (augment_pixels, bilinear_sample,
 
 
 @pytest.fixture(autouse=True, scope='module')
-def _one_thread():
+def _one_thread(suite_threads):
     """Tiny tensors: more threads only spin on the shared cores (OpenMP
     barriers make small index_add_ calls 100x slower under load)."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

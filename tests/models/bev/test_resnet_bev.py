@@ -58,11 +58,11 @@ def test_trunk_init_and_input_checks():
 
 
 @pytest.fixture
-def single_thread():
+def single_thread(suite_threads):
     """Tiny tensors: one intra-op thread is faster and, on a shared machine,
     avoids threads spinning against other processes (restored afterwards)."""
     before = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(before)
 

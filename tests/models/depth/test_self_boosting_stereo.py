@@ -34,11 +34,11 @@ HYPS0 = np.linspace(2.25, 57.75, 12)        # round-0 hypotheses, default bins
 
 
 @pytest.fixture(autouse=True, scope='module')
-def _one_thread():
+def _one_thread(suite_threads):
     """Tiny tensors: more threads only spin on the shared cores (OpenMP
     barriers make small index_add_ calls 100x slower under load)."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

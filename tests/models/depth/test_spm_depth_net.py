@@ -16,10 +16,10 @@ STRIDE = 16
 
 
 @pytest.fixture(autouse=True, scope='module')
-def _one_thread():
+def _one_thread(suite_threads):
     """Tiny tensors: more threads only spin on the shared cores (16x slower)."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

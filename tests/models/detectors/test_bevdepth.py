@@ -22,10 +22,10 @@ OVERFIT_RATIO = 0.7
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     """One intra-op thread: faster on the shared 2 cores and reproducible."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

@@ -35,10 +35,10 @@ SOURCES = ('segmentor', 'gt_projection')
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     """One intra-op thread: faster on the shared 2 cores and reproducible."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 

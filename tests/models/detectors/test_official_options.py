@@ -30,9 +30,9 @@ def tiny_cfg(synthetic_infos):
 
 
 @pytest.fixture(scope='module')
-def scope():
+def scope(suite_threads):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     with DefaultScope.overwrite_default_scope('iabev'):
         yield
     torch.set_num_threads(threads)

@@ -40,9 +40,9 @@ CAM_YAWS = (0.0, 100.0, -115.0)
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 
