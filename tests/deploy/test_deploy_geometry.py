@@ -47,6 +47,9 @@ def test_voxel_index_equals_the_view_transformer(tiny_cfgs, tiny_models):
         got = frustum_voxel_index(feat_hw, vt.feat_stride, vt.depth_bins,
                                   vt.bev, geo['cam2img'], geo['img_aug'],
                                   geo['cam2bev'])
+        # exact: both are float64 (lss.voxel_index's docstring); float32
+        # put ~4 in 2.4M points across a cell boundary, float64 rounding is
+        # 2^29 times finer, so a flip would mean a different geometry
         assert torch.equal(got, ref)
         inside += int((ref >= 0).sum())
     assert inside > 0.2 * 2 * ref.numel()

@@ -141,6 +141,8 @@ def test_shared_mode_equals_depthnet_bitwise():
                 ref = depth_net(x, m)
                 torch.manual_seed(7)
                 out = net(x, m, _objects())
+            # bitwise by construction: the same DepthNet kernels on the same
+            # input, and SPM adds exact zeros (zero-init residuals)
             assert torch.equal(out['depth_logits'], ref['depth_logits']), mode
             assert torch.equal(out['context'], ref['context']), mode
     assert net.depth_channels == D and net.context_channels == CTX
@@ -172,7 +174,8 @@ def test_category_matches_dense_reference(kernel_size, hidden):
         ref = _reference(net, x, m)
         shared = net.depth_net(x, m)['depth_logits']
     torch.testing.assert_close(out['depth_logits'], ref, rtol=1e-5, atol=1e-5)
-    # background = shared logits exactly; object cells really changed
+    # background = shared logits exactly (copied, the same DepthNet call:
+    # bitwise by construction); object cells really changed
     bg = ~_cells_mask()
     assert torch.equal(out['depth_logits'].permute(0, 2, 3, 1)[bg],
                        shared.permute(0, 2, 3, 1)[bg])
@@ -263,6 +266,7 @@ def test_without_box_embedding_gate_is_per_group_constant():
         torch.testing.assert_close(out, _reference(net, x, m), rtol=1e-5,
                                    atol=1e-5)
         objs.box_hw.uniform_(0.1, 0.9)
+        # the same module on the same input (box_hw unread): bitwise
         assert torch.equal(net(x, m, objs)['depth_logits'], out)
 
 
@@ -277,6 +281,7 @@ def test_zero_objects_equal_shared_with_finite_gradients(mode):
         out = net(x, m, objs)
         torch.manual_seed(5)
         shared = net.depth_net(x, m)
+        # no object pixel: SPM returns the DepthNet call itself (bitwise)
         assert torch.equal(out['depth_logits'], shared['depth_logits'])
         assert out['object_logits'].shape == (0, D)
         out['depth_logits'].log_softmax(1).mean().backward()

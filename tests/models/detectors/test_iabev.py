@@ -367,6 +367,8 @@ def test_batch_without_2d_instances(model, samples):
         assert torch.isfinite(value), name
     assert losses['loss_abs_depth'].item() == 0.0
     assert losses['loss_rel_depth'].item() == 0.0
+    # no object pixel to fuse: the depth logits are the mono tensor (bitwise
+    # by construction, as in the other mono == depth checks below)
     assert torch.equal(depth_out['depth_logits'], depth_out['mono_logits'])
     assert depth_out['stereo']['record'] == []
     sum(losses.values()).backward()
@@ -594,6 +596,8 @@ def test_predictions_read_no_ground_truth(model, samples):
                for i in inst)
     ref = _predict(model, data)
     assert sum(len(r[0]) for r in ref) > 0
+    # bitwise by construction: the same model, kernels and inputs (the GT
+    # fields are never read), so even top-k's order among ties is the same
     for variant in (_strip_gt(data), _reorder_gt(data)):
         for got, want in zip(_predict(model, variant), ref):
             for g, w in zip(got, want):
@@ -644,6 +648,9 @@ def test_bevdepth_checkpoint_loads_into_iabev_exactly(tiny_cfg, samples, scope,
     data = _preprocess(bevdepth, samples['segmentor'], False)
     got, want = _predict(iabev, data), _predict(bevdepth, data)
     assert sum(len(w[0]) for w in want) > 0
+    # exact: the same modules with the same weights run the same kernels on
+    # the same inputs (SPM's zero-init residuals add exact zeros), so the
+    # head maps, and with them top-k's tie order, are bitwise equal
     for g_sample, w_sample in zip(got, want):
         for g, w in zip(g_sample, w_sample):
             torch.testing.assert_close(g, w, rtol=0, atol=0)

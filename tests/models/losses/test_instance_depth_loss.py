@@ -121,6 +121,7 @@ def test_losses_equal_per_object_loop(seed, match_gt_box):
     # (B, N, H, W) maps are accepted too
     again = loss(logits, objects, depth.view(1, *depth.shape),
                  box.view(1, *box.shape))
+    # the same elements in the same order through the same kernels: bitwise
     assert torch.equal(again['loss_abs'], got['loss_abs'])
 
 

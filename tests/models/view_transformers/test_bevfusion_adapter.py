@@ -415,6 +415,7 @@ def test_explicit_objects_and_missing_instances():
                            objects.pixel_index)
         empty = module(x, None, **mats, metas=None, objects=type(
             objects).empty(B * N, FEAT_HW, STRIDE))
+    # the same module on the same features and objects: bitwise
     torch.testing.assert_close(given, parsed, rtol=0, atol=0)
     assert (given - empty).abs().max() > 1e-3
 
