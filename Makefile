@@ -48,8 +48,22 @@ $(VENV)/.mmdet3d: $(VENV)/.installed Makefile
 
 install-mmdet3d: $(VENV)/.mmdet3d
 
+# `make test` = the whole suite on the CPU's own kernels and torch's thread
+# count, then the numerics-sensitive tests (tests/conftest.py marks every test
+# of tests/ops, models, deploy, evaluation `numerics` but the few marked
+# `main_pass_only`) again on another CPU path: AVX2 kernels (ATen's dispatch
+# and oneDNN's, as on an AVX2-only CPU, where an AVX-512 CI machine would
+# never go) at 1 and at 2 intra-op threads (IABEV_CPU_THREADS pins torch's
+# count for the whole run; tests/conftest.py).
+NUMERICS_TESTS := tests/ops tests/models tests/deploy tests/evaluation
+AVX2_ENV := ATEN_CPU_CAPABILITY=avx2 ONEDNN_MAX_CPU_ISA=AVX2
+
 test: install install-mmdet3d
 	$(PY) -m pytest tests
+	$(AVX2_ENV) OMP_NUM_THREADS=1 IABEV_CPU_THREADS=1 \
+		$(PY) -m pytest -m numerics $(NUMERICS_TESTS)
+	$(AVX2_ENV) IABEV_CPU_THREADS=2 \
+		$(PY) -m pytest -m numerics $(NUMERICS_TESTS)
 
 test-mmdet3d: install-mmdet3d
 	$(PY) -m pytest tests/interop tests/registry

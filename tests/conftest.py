@@ -82,3 +82,30 @@ def suite_threads() -> int:
     on shared cores), or the count pinned by ``IABEV_CPU_THREADS``."""
     pinned = pinned_threads()
     return 1 if pinned is None else pinned
+
+
+# The numerics-sensitive part of the suite, which `make test` runs again
+# under AVX2 kernels at 1 and at 2 threads (Makefile, README "make test"):
+# every test of these folders except those marked `main_pass_only`.
+NUMERICS_DIRS = ('ops', 'models', 'deploy', 'evaluation')
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        'markers', 'numerics: compares numbers that depend on the CPU path '
+        '(kernels, ISA, thread count); set on every test of tests/'
+        + ', tests/'.join(NUMERICS_DIRS) + ' unless main_pass_only')
+    config.addinivalue_line(
+        'markers', 'main_pass_only(reason): a test of those folders that the '
+        "AVX2 / thread-count passes of `make test` skip (reason: why the "
+        'main pass suffices, e.g. a trend whose margin dwarfs rounding)')
+
+
+def pytest_collection_modifyitems(config, items):
+    root = Path(__file__).resolve().parent
+    numerics = [root / d for d in NUMERICS_DIRS]
+    for item in items:
+        path = Path(str(item.fspath)).resolve()
+        if any(folder in path.parents for folder in numerics) and \
+                item.get_closest_marker('main_pass_only') is None:
+            item.add_marker(pytest.mark.numerics)

@@ -50,13 +50,22 @@ test_pipeline = ([dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D'
                   else t for t in _base_.test_pipeline[:-1]]
                  + [dict(type='iabev.LoadInstances2D', **instances2d)]
                  + _base_.test_pipeline[-1:])
+# Samplers spelled out here, not only inherited, so that no change of the
+# parent brings back mmengine 0.10.7's sleep: with a DefaultSampler the
+# iteration-based loop restarts the dataloader at every epoch end and sleeps
+# 2 s there (`_InfiniteDataloaderIterator`; 9 iterations of this config on
+# the tests' 4-sample train split: 2 sleeps, 4 s of a 46 s run on the
+# shared cores; none with InfiniteSampler).  The test loop runs one finite
+# pass (no restart, no sleep): DefaultSampler is what it needs there.
 train_dataloader = dict(
     batch_size=1, num_workers=0, persistent_workers=False,
+    sampler=dict(_delete_=True, type='InfiniteSampler', shuffle=True),
     dataset=dict(data_root=data_root,
                  ann_file=train_ann_file,
                  pipeline=train_pipeline))
 test_dataloader = dict(
     batch_size=1, num_workers=0, persistent_workers=False,
+    sampler=dict(_delete_=True, type='DefaultSampler', shuffle=False),
     dataset=dict(data_root=data_root,
                  ann_file=val_ann_file,
                  pipeline=test_pipeline))
