@@ -22,6 +22,15 @@ from export_helpers import CONFIGS  # noqa: E402
 NUM_SAMPLES = 2
 HEAD_ATOL = 1e-5
 
+# The AVX2 / thread-count passes of `make test` skip this module: most of
+# its cost is the two ONNX exports (tracing, not numerics), onnxruntime's
+# kernels follow neither ATEN_CPU_CAPABILITY nor IABEV_CPU_THREADS, and the
+# torch side of the same graph against eager predict runs in those passes
+# (test_export_graph.py).
+pytestmark = pytest.mark.main_pass_only(
+    reason='ONNX export + onnxruntime: not on the torch kernel path the '
+    'passes vary; test_export_graph.py covers it')
+
 
 @pytest.fixture(scope='module')
 def exports(checkpoints, tmp_path_factory):
