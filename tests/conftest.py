@@ -6,8 +6,8 @@ drop to one thread (they take ``suite_threads``) and of the training runs'
 ``CPUThreadsHook`` (it reads the same variable), so that ``make test`` can
 run the numerics-sensitive tests at 1 and at 2 threads.  Unset, modules of
 tiny tensors run at one thread (faster on shared cores) and the rest at
-torch's default.  The header of the run names the count and the CPU
-capability torch dispatches to (``ATEN_CPU_CAPABILITY`` caps it).
+torch's default.  The run's header and its last line name the count and
+the CPU capability torch dispatches to (``ATEN_CPU_CAPABILITY`` caps it).
 """
 from pathlib import Path
 
@@ -42,7 +42,6 @@ def synthetic_infos(synthetic_root, tmp_path_factory) -> dict:
                                   tmp_path_factory.mktemp('synth_infos'),
                                   progress=False)
     return {'root': Path(synthetic_root), **paths}
-
 
 
 def _cpu_line() -> str:
