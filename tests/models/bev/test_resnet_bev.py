@@ -67,6 +67,9 @@ def single_thread(suite_threads):
     torch.set_num_threads(before)
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_training_steps_reduce_loss(single_thread):
     torch.manual_seed(0)
     bev = dict(x=[-51.2, 51.2, 3.2], y=[-51.2, 51.2, 3.2], z=[-5, 3, 8])

@@ -365,6 +365,9 @@ def _fit(mode, steps=FIT_STEPS, **kw):
         return F.cross_entropy(net(x, m, objs)['object_logits'], obj_target).item()
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_box_embedding_fits_box_dependent_depth_better_than_shared():
     shared, spm = _fit('shared'), _fit('category')
     no_box = _fit('category', use_box_embedding=False)

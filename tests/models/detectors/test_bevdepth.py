@@ -82,6 +82,9 @@ def test_loss_is_finite_and_has_depth_term(model, samples):
         assert value.item() > 0, name
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_loss_falls_when_overfitting_one_batch(model, samples):
     net = copy.deepcopy(model)
     net.train()

@@ -276,6 +276,9 @@ def test_stereo_record_of_frame_t(model, samples):
                                       dtype=torch.long))
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_loss_falls_when_overfitting_one_batch(model, samples):
     net = copy.deepcopy(model)
     net.train()

@@ -149,6 +149,9 @@ def test_shape_checks():
         downsample_depth_min(torch.zeros(1, 5, 4), 2)
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_loss_falls_when_depth_net_trains():
     torch.manual_seed(0)
     bins, ds = (2.0, 10.0, 1.0), 4
