@@ -58,15 +58,18 @@ def test_trunk_init_and_input_checks():
 
 
 @pytest.fixture
-def single_thread():
+def single_thread(suite_threads):
     """Tiny tensors: one intra-op thread is faster and, on a shared machine,
     avoids threads spinning against other processes (restored afterwards)."""
     before = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(before)
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_training_steps_reduce_loss(single_thread):
     torch.manual_seed(0)
     bev = dict(x=[-51.2, 51.2, 3.2], y=[-51.2, 51.2, 3.2], z=[-5, 3, 8])

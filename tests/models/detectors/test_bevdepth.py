@@ -22,10 +22,10 @@ OVERFIT_RATIO = 0.7
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     """One intra-op thread: faster on the shared 2 cores and reproducible."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 
@@ -82,6 +82,9 @@ def test_loss_is_finite_and_has_depth_term(model, samples):
         assert value.item() > 0, name
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_loss_falls_when_overfitting_one_batch(model, samples):
     net = copy.deepcopy(model)
     net.train()

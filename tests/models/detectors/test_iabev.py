@@ -35,10 +35,10 @@ SOURCES = ('segmentor', 'gt_projection')
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     """One intra-op thread: faster on the shared 2 cores and reproducible."""
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 
@@ -276,6 +276,9 @@ def test_stereo_record_of_frame_t(model, samples):
                                       dtype=torch.long))
 
 
+@pytest.mark.main_pass_only(reason='a training trend: its margin dwarfs '
+                            'kernel rounding; the AVX2 / thread passes '
+                            'add nothing')
 def test_loss_falls_when_overfitting_one_batch(model, samples):
     net = copy.deepcopy(model)
     net.train()
@@ -367,6 +370,8 @@ def test_batch_without_2d_instances(model, samples):
         assert torch.isfinite(value), name
     assert losses['loss_abs_depth'].item() == 0.0
     assert losses['loss_rel_depth'].item() == 0.0
+    # no object pixel to fuse: the depth logits are the mono tensor (bitwise
+    # by construction, as in the other mono == depth checks below)
     assert torch.equal(depth_out['depth_logits'], depth_out['mono_logits'])
     assert depth_out['stereo']['record'] == []
     sum(losses.values()).backward()
@@ -594,6 +599,8 @@ def test_predictions_read_no_ground_truth(model, samples):
                for i in inst)
     ref = _predict(model, data)
     assert sum(len(r[0]) for r in ref) > 0
+    # bitwise by construction: the same model, kernels and inputs (the GT
+    # fields are never read), so even top-k's order among ties is the same
     for variant in (_strip_gt(data), _reorder_gt(data)):
         for got, want in zip(_predict(model, variant), ref):
             for g, w in zip(got, want):
@@ -644,6 +651,9 @@ def test_bevdepth_checkpoint_loads_into_iabev_exactly(tiny_cfg, samples, scope,
     data = _preprocess(bevdepth, samples['segmentor'], False)
     got, want = _predict(iabev, data), _predict(bevdepth, data)
     assert sum(len(w[0]) for w in want) > 0
+    # exact: the same modules with the same weights run the same kernels on
+    # the same inputs (SPM's zero-init residuals add exact zeros), so the
+    # head maps, and with them top-k's tie order, are bitwise equal
     for g_sample, w_sample in zip(got, want):
         for g, w in zip(g_sample, w_sample):
             torch.testing.assert_close(g, w, rtol=0, atol=0)

@@ -40,9 +40,9 @@ CAM_YAWS = (0.0, 100.0, -115.0)
 
 
 @pytest.fixture(scope='module', autouse=True)
-def one_thread():
+def one_thread(suite_threads):
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(suite_threads)
     yield
     torch.set_num_threads(threads)
 
@@ -415,6 +415,7 @@ def test_explicit_objects_and_missing_instances():
                            objects.pixel_index)
         empty = module(x, None, **mats, metas=None, objects=type(
             objects).empty(B * N, FEAT_HW, STRIDE))
+    # the same module on the same features and objects: bitwise
     torch.testing.assert_close(given, parsed, rtol=0, atol=0)
     assert (given - empty).abs().max() > 1e-3
 
