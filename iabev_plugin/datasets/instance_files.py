@@ -17,8 +17,9 @@ from pycocotools import mask as mask_utils
 
 from ..structures.classes import NUSCENES_CLASSES
 from ..utils.io import atomic_write
-from ..utils.validation import (check_number, check_output_file, check_rle,
-                                read_json)
+from ..utils.validation import (check_integer, check_number,
+                                check_output_file, check_polygons, check_rle,
+                                check_uncompressed_rle, read_json)
 
 PathLike = Union[str, os.PathLike]
 FORMAT_NAME = 'iabev-instances2d'
@@ -64,8 +65,11 @@ def check_entry_values(entry: Mapping, where: str,
     bbox = entry['bbox']
     if not isinstance(bbox, (list, tuple)) or len(bbox) != 4:
         raise ValueError(f'{where}: bbox must be [x1, y1, x2, y2], got {bbox}')
-    for v in bbox:
-        check_number(v, f'{where}: bbox {list(bbox)}')
+    x1, y1, x2, y2 = (check_number(v, f'{where}: bbox {list(bbox)}')
+                      for v in bbox)
+    if x2 < x1 or y2 < y1:
+        raise ValueError(f'{where}: bbox {list(bbox)} must be [x1, y1, x2, y2] '
+                         'with x2 >= x1 and y2 >= y1')
     check_rle(entry['segmentation'], where,
               None if image_hw is None else tuple(image_hw))
 
@@ -202,6 +206,9 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
                    if not isinstance(im, Mapping) or k not in im]
         if missing:
             raise KeyError(f'{images_source}: images[{i}] lacks {missing}')
+        for key in ('height', 'width'):
+            check_integer(im[key], f'{images_source}: images[{i}] '
+                          f'({im["file_name"]}) {key}', low=1)
     for i, c in enumerate(coco['categories']):
         if not isinstance(c, Mapping) or 'id' not in c or 'name' not in c:
             raise KeyError(f"{images_source}: categories[{i}] lacks 'id' / "
@@ -237,12 +244,17 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
         h, w = int(im['height']), int(im['width'])
         seg = r['segmentation']
         if isinstance(seg, list):                 # polygons
-            rle = mask_utils.merge(mask_utils.frPyObjects(seg, h, w))
+            check_polygons(seg, where, image_hw=(h, w))
+            rle = mask_utils.merge(mask_utils.frPyObjects(
+                [[float(v) for v in poly] for poly in seg], h, w))
         elif not isinstance(seg, Mapping):
             raise ValueError(f'{where}: segmentation must be polygons or a '
                              f'COCO RLE dict, got {type(seg).__name__}')
         elif isinstance(seg.get('counts'), list):  # uncompressed RLE
-            rle = mask_utils.frPyObjects(seg, h, w)
+            check_uncompressed_rle(seg, where, image_hw=(h, w))
+            rle = mask_utils.frPyObjects(
+                {'size': [h, w], 'counts': [int(c) for c in seg['counts']]},
+                h, w)
         else:
             check_rle(seg, where, image_hw=(h, w))
             counts = seg['counts']
@@ -258,6 +270,9 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
                                  f'got {bbox!r}')
             x, y, bw, bh = (check_number(v, f'{where}: bbox {list(bbox)}')
                             for v in bbox)
+            if bw < 0 or bh < 0:
+                raise ValueError(f'{where}: bbox {list(bbox)} is COCO [x, y, '
+                                 'w, h]: expected width and height >= 0')
         else:
             x, y, bw, bh = (float(v) for v in mask_utils.toBbox(rle))
         counts = rle['counts']

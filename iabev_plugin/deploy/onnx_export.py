@@ -110,6 +110,9 @@ def load_model(cfg, checkpoint: str) -> torch.nn.Module:
             isinstance(v, torch.Tensor) for v in state_dict.values()):
         raise ValueError(f'checkpoint {checkpoint!r}: expected a state dict '
                          f"(or a dict with 'state_dict') of tensors")
+    # NaN weights export to a NaN graph whose parity with torch "holds"
+    from iabev_plugin.utils.validation import check_finite_state_dict
+    check_finite_state_dict(state_dict, f'checkpoint {checkpoint}')
     own = model.state_dict()
     missing = sorted(set(own) - set(state_dict))
     unexpected = sorted(set(state_dict) - set(own))

@@ -225,6 +225,7 @@ class NonFiniteGuardHook(Hook):
         from mmengine.model import is_model_wrapper
         from mmengine.optim import OptimWrapperDict
         self.num_skipped, self._first_skip = 0, None
+        self._start_iter = runner.iter
         model = runner.model.module if is_model_wrapper(runner.model) \
             else runner.model
         names = {id(p): n for n, p in model.named_parameters()}
@@ -237,6 +238,18 @@ class NonFiniteGuardHook(Hook):
         for guard in self._guards:
             guard.remove()
         self._guards = []
+        self._refuse_untrained(runner, runner.iter)
+
+    def _refuse_untrained(self, runner, done_iter: int) -> None:
+        """A run whose every iteration was skipped trained nothing: its
+        'result' would be the initial weights under a trained name."""
+        ran = done_iter - getattr(self, '_start_iter', 0)
+        if self.num_skipped and self.num_skipped >= ran:
+            raise NonFiniteLossError(
+                f'training failed: all {ran} iteration(s) of this run were '
+                f'non-finite and skipped (the first: {self._first_skip}), so '
+                'the weights were never updated; no checkpoint of them was '
+                f'written. {_ADVICE}')
 
     def after_train_iter(self, runner, batch_idx: int,
                          data_batch: Optional[dict] = None,
@@ -282,6 +295,9 @@ class NonFiniteGuardHook(Hook):
             f'{self.num_skipped} of at most {self.max_skipped_steps})')
 
     def before_save_checkpoint(self, runner, checkpoint: dict) -> None:
+        # (called from CheckpointHook.after_train_iter: iteration runner.iter
+        # is done, the counter not yet advanced)
+        self._refuse_untrained(runner, runner.iter + 1)
         state = checkpoint.get('state_dict', {})
         bad = [k for k, v in state.items()
                if torch.is_tensor(v) and v.is_floating_point()

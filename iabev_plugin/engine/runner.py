@@ -20,7 +20,8 @@ from mmengine.model import is_model_wrapper
 from mmengine.runner import Runner
 
 from iabev_plugin.registry import RUNNERS
-from iabev_plugin.utils.validation import (checkpoint_state_dict,
+from iabev_plugin.utils.validation import (check_optimizer_state,
+                                           checkpoint_state_dict,
                                            load_state_dict_checked,
                                            read_checkpoint)
 
@@ -63,6 +64,8 @@ class CheckedRunner(Runner):
         checkpoint = read_checkpoint(filename, map_location=map_location)
         if getattr(self, '_resuming', False):
             self._check_resumable(checkpoint, filename)
+            # NaN moments would poison the first step after resuming
+            check_optimizer_state(checkpoint, f'--resume {filename}')
         self.call_hook('after_load_checkpoint', checkpoint=checkpoint)
         model = self.model.module if is_model_wrapper(self.model) \
             else self.model

@@ -314,6 +314,9 @@ def results_to_arrays(results: Mapping[str, List[dict]],
         recs.extend(boxes)
         samples.extend([sample_index[token]] * len(boxes))
     for i, r in enumerate(recs):
+        if not isinstance(r, Mapping):
+            raise ValueError(f'{name}: box {i} must be a dict of '
+                             f'{list(RESULT_KEYS)}, got {type(r).__name__}')
         missing = [k for k in RESULT_KEYS if k not in r]
         if missing:
             raise KeyError(f'{name}: box {i} of sample {r.get("sample_token")}'
@@ -349,16 +352,45 @@ def results_to_arrays(results: Mapping[str, List[dict]],
         raise ValueError(f'{name}: translation/size (3), rotation (4), '
                          f'velocity (2) and detection_score must be numbers '
                          f'({err})') from err
+    # which record a row is: 'box 2 of sample abc'
+    position = [i for boxes in results.values() for i in range(len(boxes))]
+
+    def where(row: int) -> str:
+        return (f'{name}: box {position[row]} of sample '
+                f'{recs[row]["sample_token"]}')
+
     for key, arr, width in (('translation', translation, 3), ('size', size, 3),
                             ('rotation', rotation, 4),
                             ('velocity', velocity, 2)):
         if arr.shape != (len(recs), width):
-            raise ValueError(f'{name}: every {key} must have {width} numbers')
-    for key, arr in (('translation', translation), ('size', size),
-                     ('rotation', rotation), ('detection_score', score)):
-        if np.isnan(arr).any():
-            raise ValueError(f'{name}: {key} may not be NaN')
-    num_pts = np.array([int(r.get('num_pts', UNKNOWN_NUM_PTS)) for r in recs])
+            row = next((j for j, r in enumerate(recs)
+                        if np.shape(r[key]) != (width,)), 0)
+            raise ValueError(f'{where(row)}: {key} must have {width} numbers, '
+                             f'got {recs[row][key]!r}'[:300])
+    # the devkit's rules (EvalBox): no NaN, and velocity may be NaN (unknown)
+    # but never infinite; sizes > 0, a rotation quaternion of non-zero norm,
+    # finite scores (the devkit's GT boxes carry -1)
+    checks = (('translation', ~np.isfinite(translation).all(1),
+               'finite numbers (no NaN or infinity)'),
+              ('size', ~(np.isfinite(size).all(1) & (size > 0).all(1)),
+               'finite numbers > 0 (no NaN or infinity)'),
+              ('rotation', ~(np.isfinite(rotation).all(1)
+                             & (np.abs(rotation).sum(1) > 0)),
+               'a finite quaternion (w, x, y, z) of non-zero norm'),
+              ('velocity', np.isinf(velocity).any(1),
+               'finite numbers (or NaN for unknown)'),
+              ('detection_score', ~np.isfinite(score), 'a finite number'))
+    for key, bad, expected in checks:
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise ValueError(f'{where(row)}: {key} must be {expected}, got '
+                             f'{recs[row][key]!r} ({int(bad.sum())} box(es) '
+                             'like it)')
+    try:
+        num_pts = np.array([int(r.get('num_pts', UNKNOWN_NUM_PTS))
+                            for r in recs])
+    except (TypeError, ValueError) as err:
+        raise ValueError(f'{name}: num_pts must be integers ({err})') from err
     sample = np.asarray(samples, np.int64)
     return EvalBoxArrays.from_columns(
         sample=sample, translation=translation, size=size,

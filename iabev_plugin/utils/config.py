@@ -160,6 +160,92 @@ def check_train_schedule(cfg: Config) -> None:
         check_number(optimizer['lr'], 'optim_wrapper.optimizer.lr', low=0.0)
 
 
+# Optimizer arguments and their ranges (None: unbounded on that side).
+_OPTIMIZER_RANGES = {'lr': (0.0, None), 'weight_decay': (0.0, None),
+                     'momentum': (0.0, 1.0), 'eps': (0.0, None)}
+# Data loader arguments that must be integers >= the bound.
+_LOADER_INTEGERS = {'batch_size': 1, 'num_workers': 0}
+
+
+def _optim_wrappers(cfg: Config) -> Dict[str, Any]:
+    """``{key prefix: wrapper dict}``: the ``optim_wrapper`` or, for a dict
+    of wrappers (``OptimWrapperDict``-style constructors), each of them."""
+    wrapper = cfg.get('optim_wrapper')
+    if not isinstance(wrapper, dict):
+        return {}
+    if 'optimizer' in wrapper or 'type' in wrapper:
+        return {'optim_wrapper': wrapper}
+    return {f'optim_wrapper.{k}': v for k, v in wrapper.items()
+            if isinstance(v, dict)}
+
+
+def check_config_values(cfg: Config) -> None:
+    """The numbers of a config that decide what a run does, checked before
+    anything is built (mmengine passes them on unchecked):
+
+    * ``train_cfg`` counts (:func:`check_train_schedule`);
+    * ``optim_wrapper.clip_grad.max_norm`` finite and > 0 (a negative norm
+      flips every gradient), ``norm_type`` > 0; optimizer ``lr`` /
+      ``weight_decay`` / ``eps`` finite and >= 0, ``momentum`` in [0, 1],
+      each of ``betas`` in [0, 1);
+    * ``randomness.seed`` an integer >= 0 (or None);
+    * the data loaders' ``batch_size`` >= 1 and ``num_workers`` >= 0
+      integers.
+
+    Raises:
+        ValueError: naming the key, the value and what was expected.
+    """
+    from iabev_plugin.utils.validation import check_integer, check_number
+    check_train_schedule(cfg)
+    for prefix, wrapper in _optim_wrappers(cfg).items():
+        clip = wrapper.get('clip_grad')
+        if isinstance(clip, dict):
+            if 'max_norm' in clip:
+                number = check_number(clip['max_norm'],
+                                      f'{prefix}.clip_grad.max_norm')
+                if number <= 0:
+                    raise ValueError(f'{prefix}.clip_grad.max_norm: expected a '
+                                     f'number > 0, got {clip["max_norm"]!r} (a '
+                                     'negative norm flips every gradient; '
+                                     'clip_grad=None turns clipping off)')
+            if 'norm_type' in clip and clip['norm_type'] != 'inf':
+                if check_number(clip['norm_type'],
+                                f'{prefix}.clip_grad.norm_type') <= 0:
+                    raise ValueError(f'{prefix}.clip_grad.norm_type: expected '
+                                     f'a number > 0, got {clip["norm_type"]!r}')
+        elif clip is not None:
+            raise ValueError(f'{prefix}.clip_grad: expected a dict (e.g. '
+                             f'dict(max_norm=35)) or None, got {clip!r}')
+        optimizer = wrapper.get('optimizer') or {}
+        if not isinstance(optimizer, dict):
+            continue
+        for key, (low, high) in _OPTIMIZER_RANGES.items():
+            if key in optimizer:
+                check_number(optimizer[key], f'{prefix}.optimizer.{key}',
+                             low=low, high=high)
+        if 'betas' in optimizer:
+            betas = optimizer['betas']
+            if not isinstance(betas, (list, tuple)) or len(betas) != 2:
+                raise ValueError(f'{prefix}.optimizer.betas: expected two '
+                                 f'numbers in [0, 1), got {betas!r}')
+            for i, beta in enumerate(betas):
+                if check_number(beta, f'{prefix}.optimizer.betas[{i}]',
+                                low=0.0) >= 1:
+                    raise ValueError(f'{prefix}.optimizer.betas[{i}]: '
+                                     f'expected a number in [0, 1), got '
+                                     f'{beta!r}')
+    randomness = cfg.get('randomness')
+    if isinstance(randomness, dict) and randomness.get('seed') is not None:
+        check_integer(randomness['seed'], 'randomness.seed', low=0)
+    for loader in ('train_dataloader', 'val_dataloader', 'test_dataloader'):
+        loader_cfg = cfg.get(loader)
+        if not isinstance(loader_cfg, dict):
+            continue
+        for key, low in _LOADER_INTEGERS.items():
+            if key in loader_cfg:
+                check_integer(loader_cfg[key], f'{loader}.{key}', low=low)
+
+
 def ensure_guard_hook(cfg: Config) -> None:
     """Add ``NonFiniteGuardHook`` (default arguments) to a config whose
     ``custom_hooks`` lack it, so that no run trains on after a NaN loss."""
@@ -185,6 +271,7 @@ def build_runner(cfg: Config):
     from iabev_plugin.engine.runner import CheckedRunner
     from iabev_plugin.utils.validation import check_output_dir
     check_output_dir(cfg.work_dir, 'work dir')
+    check_config_values(cfg)
     ensure_guard_hook(cfg)
     try:
         return CheckedRunner.from_cfg(cfg)

@@ -13,7 +13,13 @@ prints it in one line (``docs/architecture.md``, "Validation").
   :func:`check_finite_state_dict`, :func:`load_state_dict_checked` (strict
   by default: a checkpoint of another model is an error, not a log line);
 * 2D masks: :func:`rle_run_lengths`, :func:`check_rle` (COCO compressed RLE
-  whose runs must cover the image exactly), :func:`check_number`.
+  whose runs must cover the image exactly), :func:`check_polygons`,
+  :func:`check_uncompressed_rle`;
+* numbers: :func:`check_number`, :func:`check_integer`, :func:`check_array`
+  (matrices, boxes: shape and finiteness, the first bad element named);
+* checkpoint content: :func:`check_state_dict_keys`,
+  :func:`check_finite_state_dict` (also non-negative batch-norm variances),
+  :func:`check_optimizer_state`.
 """
 from __future__ import annotations
 
@@ -193,6 +199,7 @@ def checkpoint_state_dict(checkpoint: Mapping, source: str,
             torch.is_tensor(v) for v in state.values()):
         raise ValueError(f"checkpoint {source} holds no model weights (no "
                          "'state_dict' of tensors)")
+    check_state_dict_keys(state, f'checkpoint {source}')
     metadata = getattr(state, '_metadata', None)
     out = type(state)() if isinstance(state, dict) else {}
     for key, value in state.items():
@@ -204,13 +211,35 @@ def checkpoint_state_dict(checkpoint: Mapping, source: str,
     return out
 
 
-def check_finite_state_dict(state: Mapping[str, Any], source: str) -> None:
-    """Every floating-point tensor of ``state`` must be finite.
+def check_state_dict_keys(state: Mapping, source: str) -> None:
+    """The names of a state dict must be strings (``torch.save`` of a dict
+    with int keys loads, and then every key lookup fails far away).
 
     Raises:
-        ValueError: naming the tensors that hold NaN or infinity.
+        ValueError: naming a key that is not a string and its type.
+    """
+    bad = [k for k in state if not isinstance(k, str)]
+    if bad:
+        raise ValueError(f'{source}: state_dict keys must be parameter names '
+                         f'(strings), got {len(bad)} key(s) of type '
+                         f'{type(bad[0]).__name__}, e.g. {short_list(bad, 3)}')
+
+
+# Batch-norm buffers that are variances: a negative one is a broken file (its
+# square root in the forward pass is NaN).
+_VARIANCE_SUFFIXES = ('running_var',)
+
+
+def check_finite_state_dict(state: Mapping[str, Any], source: str) -> None:
+    """Every floating-point tensor of ``state`` must be finite, its keys
+    strings and its batch-norm ``running_var`` buffers non-negative.
+
+    Raises:
+        ValueError: naming the tensors that hold NaN or infinity, a negative
+            variance, or a key that is not a string.
     """
     import torch
+    check_state_dict_keys(state, source)
     bad = [k for k, v in state.items()
            if torch.is_tensor(v) and (v.is_floating_point() or v.is_complex())
            and not bool(torch.isfinite(v).all())]
@@ -218,6 +247,63 @@ def check_finite_state_dict(state: Mapping[str, Any], source: str) -> None:
         raise ValueError(f'{source}: {len(bad)} tensor(s) hold NaN or '
                          f'infinite values, e.g. {short_list(bad, 3)} (weights '
                          'of a diverged training run?)')
+    negative = [k for k, v in state.items()
+                if k.endswith(_VARIANCE_SUFFIXES) and torch.is_tensor(v)
+                and v.is_floating_point() and bool((v < 0).any())]
+    if negative:
+        raise ValueError(f'{source}: {len(negative)} batch-norm variance(s) '
+                         f'are negative, e.g. {short_list(negative, 3)}; '
+                         'expected running_var >= 0 (a corrupt or hand-edited '
+                         'checkpoint?)')
+
+
+def _non_finite_paths(value: Any, path: str, out: List[str]) -> None:
+    """Collect the paths of non-finite tensors / floats inside ``value``."""
+    import torch
+    if torch.is_tensor(value):
+        if (value.is_floating_point() or value.is_complex()) and not bool(
+                torch.isfinite(value).all()):
+            out.append(path)
+    elif isinstance(value, float):
+        if not math.isfinite(value):
+            out.append(path)
+    elif isinstance(value, Mapping):
+        for k, v in value.items():
+            _non_finite_paths(v, f'{path}.{k}', out)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            _non_finite_paths(v, f'{path}[{i}]', out)
+
+
+def check_optimizer_state(checkpoint: Mapping, source: str) -> None:
+    """The optimizer state of a training checkpoint (``checkpoint['optimizer']``,
+    mmengine's ``OptimWrapper.state_dict()``, one per wrapper for a dict of
+    wrappers): finite moments and hyper-parameters, learning rates >= 0.
+
+    Raises:
+        ValueError: naming the entry (``optimizer.state.3.exp_avg``,
+            ``optimizer.param_groups[0].lr``) and what was expected.
+    """
+    optimizer = checkpoint.get('optimizer')
+    if optimizer is None:
+        return
+    if not isinstance(optimizer, Mapping):
+        raise ValueError(f"{source}: 'optimizer' must be an optimizer state "
+                         f'dict, got {type(optimizer).__name__}')
+    bad: List[str] = []
+    _non_finite_paths(optimizer, 'optimizer', bad)
+    if bad:
+        raise ValueError(f'{source}: {len(bad)} optimizer state entr'
+                         f'{"y holds" if len(bad) == 1 else "ies hold"} NaN or '
+                         f'infinite values, e.g. {short_list(bad, 3)} (resume '
+                         'from an earlier checkpoint)')
+    wrappers = [optimizer] if 'param_groups' in optimizer else [
+        v for v in optimizer.values() if isinstance(v, Mapping)]
+    for wrapper in wrappers:
+        for i, group in enumerate(wrapper.get('param_groups') or []):
+            if isinstance(group, Mapping) and 'lr' in group:
+                check_number(group['lr'], f'{source}: optimizer.param_groups'
+                             f'[{i}].lr', low=0.0)
 
 
 class LoadReport(NamedTuple):
@@ -393,3 +479,104 @@ def check_number(value: Any, where: str, low: Optional[float] = None,
         raise ValueError(f'{where}: expected a number in [{low}, {high}], got '
                          f'{value!r}')
     return number
+
+
+def check_integer(value: Any, where: str, low: Optional[int] = None,
+                  high: Optional[int] = None) -> int:
+    """An integer (not a bool, not a float), within ``[low, high]`` when given.
+
+    Raises:
+        ValueError: naming ``where`` and the value.
+    """
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise ValueError(f'{where}: expected an integer, got {value!r}')
+    if (low is not None and value < low) or (high is not None
+                                             and value > high):
+        bounds = (f'>= {low}' if high is None else
+                  f'<= {high}' if low is None else f'in [{low}, {high}]')
+        raise ValueError(f'{where}: expected an integer {bounds}, got {value!r}')
+    return int(value)
+
+
+def check_array(value: Any, where: str,
+                shape: Optional[Sequence[Optional[int]]] = None,
+                finite: bool = True) -> np.ndarray:
+    """A numeric array (a matrix, a box) of ``shape`` (``None`` = any size
+    along that axis) whose elements are finite.
+
+    Returns:
+        the value as a float64 array.
+
+    Raises:
+        ValueError: naming ``where``, the expected shape, or the first
+            non-finite element (its index and value).
+    """
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ValueError(f'{where}: expected numbers, got '
+                         f'{str(value)[:80]}') from None
+    if shape is not None and (arr.ndim != len(shape) or any(
+            want is not None and got != want
+            for got, want in zip(arr.shape, shape))):
+        want = 'x'.join('N' if d is None else str(d) for d in shape)
+        raise ValueError(f'{where}: expected a {want} array, got shape '
+                         f'{list(arr.shape)}')
+    if finite and not np.isfinite(arr).all():
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(arr))[0])
+        raise ValueError(f'{where}: expected finite numbers, element '
+                         f'{list(idx)} is {arr[idx]}')
+    return arr
+
+
+def check_polygons(seg: Any, where: str,
+                   image_hw: Optional[Tuple[int, int]] = None) -> None:
+    """COCO polygons: a non-empty list of ``[x1, y1, x2, y2, ...]`` with at
+    least three finite points each (pycocotools fails with a low-level
+    error or returns an empty mask otherwise).
+
+    Raises:
+        ValueError: naming ``where``, the polygon and what was expected.
+    """
+    if not isinstance(seg, (list, tuple)) or not seg:
+        raise ValueError(f'{where}: segmentation polygons must be a non-empty '
+                         'list of [x1, y1, x2, y2, ...] lists, got '
+                         f'{str(seg)[:60]}')
+    for k, poly in enumerate(seg):
+        if not isinstance(poly, (list, tuple)) or len(poly) < 6 \
+                or len(poly) % 2:
+            raise ValueError(f'{where}: segmentation polygon [{k}] must be a '
+                             'list of at least 3 (x, y) points (an even count '
+                             f'>= 6 of numbers), got {str(poly)[:60]}')
+        for v in poly:
+            check_number(v, f'{where}: segmentation polygon [{k}]')
+
+
+def check_uncompressed_rle(seg: Any, where: str,
+                           image_hw: Optional[Tuple[int, int]] = None
+                           ) -> Tuple[int, int]:
+    """COCO uncompressed RLE ``{'size': [H, W], 'counts': [int, ...]}``:
+    non-negative integer runs covering exactly ``H * W`` pixels.
+
+    Raises:
+        ValueError: naming ``where`` and what is wrong.
+    """
+    size = seg.get('size') if isinstance(seg, Mapping) else None
+    if (not isinstance(size, (list, tuple)) or len(size) != 2
+            or not all(isinstance(v, (int, np.integer)) and not
+                       isinstance(v, bool) and v > 0 for v in size)):
+        raise ValueError(f'{where}: segmentation size must be [H, W] with '
+                         f'positive integers, got {size!r}')
+    h, w = int(size[0]), int(size[1])
+    if image_hw is not None and (h, w) != tuple(image_hw):
+        raise ValueError(f'{where}: mask size {[h, w]} differs from the image '
+                         f'size {list(image_hw)}')
+    counts = seg['counts']
+    if not counts or not all(isinstance(c, (int, np.integer)) and not
+                             isinstance(c, bool) and c >= 0 for c in counts):
+        raise ValueError(f'{where}: uncompressed RLE counts must be a '
+                         'non-empty list of integers >= 0')
+    if sum(int(c) for c in counts) != h * w:
+        raise ValueError(f'{where}: RLE runs cover {sum(counts)} pixels, the '
+                         f'mask size {[h, w]} has {h * w}')
+    return h, w

@@ -16,11 +16,23 @@ from typing import Any, Dict, Mapping, Union
 
 # Bumped when the content of an info changes in a way readers must know.
 # 1.2: metainfo 'source' (database version + calibration fingerprint).
-INFO_VERSION = '1.2'
+# 1.3: metainfo 'source' also fingerprints every table (annotations, poses).
+INFO_VERSION = '1.3'
 BOX_CONVENTION = 'gravity_center'
 # The tables whose content decides every matrix of an info (intrinsics and
 # sensor mounting): their fingerprint is recorded in metainfo['source'].
 CALIBRATION_TABLES = ('calibrated_sensor', 'sensor')
+# Every table the devkit's ``NuScenes`` loads (``NuScenes.table_names``): an
+# info depends on all of them (boxes, attributes, poses, timestamps), so all
+# are fingerprinted (a world re-rendered with another moving share has the
+# same calibration and tokens but other annotations).
+NUSCENES_TABLES = (
+    'attribute', 'calibrated_sensor', 'category', 'ego_pose', 'instance',
+    'log', 'map', 'sample', 'sample_annotation', 'sample_data', 'scene',
+    'sensor', 'visibility')
+# Bytes read at a time when hashing a table (real nuScenes tables are
+# hundreds of MB).
+_HASH_CHUNK = 1 << 20
 
 METAINFO_KEYS = ('dataset', 'version', 'info_version', 'categories',
                  'box_convention')
@@ -63,11 +75,34 @@ def calibration_fingerprint(tables: Union[str, os.PathLike]) -> str:
     return digest.hexdigest()
 
 
+def tables_fingerprint(tables: Union[str, os.PathLike]) -> str:
+    """SHA-256 of the bytes of every table of a nuScenes table folder
+    (``NUSCENES_TABLES``, in that order; a missing table counts as absent).
+
+    Bytes, not parsed records: reading real nuScenes' 0.5 GB of JSON at every
+    dataset load would cost a minute; re-formatting the tables by hand then
+    counts as a change (re-run ``create-data``).
+    """
+    digest = hashlib.sha256()
+    for name in NUSCENES_TABLES:
+        path = Path(tables) / f'{name}.json'
+        digest.update(name.encode())
+        if not path.is_file():
+            digest.update(b'<absent>')
+            continue
+        with open(path, 'rb') as f:
+            while chunk := f.read(_HASH_CHUNK):
+                digest.update(chunk)
+        digest.update(b'<end>')
+    return digest.hexdigest()
+
+
 def database_source(root: Union[str, os.PathLike], version: str) -> Dict[str, str]:
     """``metainfo['source']`` of infos made from the database at ``root``."""
+    tables = Path(root) / version
     return {'database_version': version,
-            'calibration_fingerprint': calibration_fingerprint(
-                Path(root) / version)}
+            'calibration_fingerprint': calibration_fingerprint(tables),
+            'tables_fingerprint': tables_fingerprint(tables)}
 
 
 def check_database_source(metainfo: Mapping[str, Any],
@@ -103,17 +138,35 @@ def check_database_source(metainfo: Mapping[str, Any],
             'its camera matrices (cam2img, lidar2cam) would be wrong '
             '(re-rendered world, other image size?); re-run `iabev '
             f'create-data nuscenes --root {data_root}` for this database')
+    if 'tables_fingerprint' not in source:
+        warnings.warn(f'{name} records only the calibration of the database it '
+                      f'was made from (info_version '
+                      f'{metainfo.get("info_version")!r} < {INFO_VERSION}), so '
+                      f'changed annotations at {tables} cannot be detected; '
+                      're-run `iabev create-data nuscenes`')
+        return
+    if tables_fingerprint(tables) != source['tables_fingerprint']:
+        raise ValueError(
+            f'{name} was made from another version of the tables at {tables}: '
+            'the calibration is the same but other tables (annotations, '
+            'poses, samples) changed since, so its boxes and attributes would '
+            'be stale (a world re-rendered with other parameters, e.g. '
+            f'another moving share?); re-run `iabev create-data nuscenes '
+            f'--root {data_root}` for this database')
 
 
-def validate_infos(infos: Any, name: str = 'infos') -> Dict[str, Any]:
+def validate_infos(infos: Any, name: str = 'infos',
+                   values: bool = True) -> Dict[str, Any]:
     """Check that ``infos`` has the layout of this package's info files.
 
-    Only the structure is checked (keys, types of the containers, the
-    ``prev_idx`` links); values are trusted.
+    The structure is checked (keys, types of the containers, the
+    ``prev_idx`` links) and, with ``values``, the numbers
+    (:func:`check_info_values`: finite matrices of the right shape, boxes).
 
     Args:
         infos: the unpickled content of an info file.
         name: what to call it in error messages (usually the file path).
+        values: check every info's numbers too.
 
     Returns:
         ``infos`` unchanged.
@@ -164,14 +217,92 @@ def validate_infos(infos: Any, name: str = 'infos') -> Dict[str, Any]:
             raise ValueError(f"{where}['images'] must map camera names to "
                              f"dicts, got {type(info['images']).__name__}")
         for cam, img in info['images'].items():
+            if not isinstance(img, dict):
+                raise ValueError(f"{where}['images'][{cam!r}] must be a dict, "
+                                 f'got {type(img).__name__}')
             missing = [k for k in IMAGE_KEYS if k not in img]
             if missing:
                 raise KeyError(f"{where}['images'][{cam!r}] lacks {missing}")
+        if not isinstance(info['instances'], list) or not all(
+                isinstance(i, dict) for i in info['instances']):
+            raise ValueError(f"{where}['instances'] must be a list of dicts")
         if info['instances']:
             missing = [k for k in INSTANCE_KEYS if k not in info['instances'][0]]
             if missing:
                 raise KeyError(f"{where}['instances'][0] lacks {missing}")
+        if values:
+            check_info_values(info, f"{where} (token {info.get('token')!r})")
     return infos
+
+
+# Matrices of an info and their shapes (docs/architecture.md, "Info file").
+_POSE_SHAPE = (4, 4)
+_CAM2IMG_SHAPES = ((3, 3), (4, 4))
+
+
+def check_info_values(info: Mapping[str, Any], where: str) -> None:
+    """The numbers of one info: finite 4x4 ``ego2global`` /
+    ``lidar_points.lidar2ego`` / ``cam2ego`` / ``lidar2cam``, a finite
+    ``cam2img`` (3x3 or 4x4) with positive focal lengths, a finite
+    timestamp, and per instance a finite ``bbox_3d`` of 7 (or 9) numbers
+    with sizes > 0, a 2-vector ``velocity`` (NaN = unknown, as nuScenes
+    has it; never infinite) and an integer label.
+
+    NaN in one camera matrix silently gives NaN depth targets and mAP 0;
+    this names the entry instead.
+
+    Raises:
+        ValueError / KeyError: naming ``where``, the key and the expectation.
+    """
+    from iabev_plugin.utils.validation import (check_array, check_integer,
+                                               check_number)
+    import numpy as np
+    check_number(info['timestamp'], f'{where}: timestamp')
+    check_array(info['ego2global'], f'{where}: ego2global', _POSE_SHAPE)
+    lidar = info['lidar_points']
+    if isinstance(lidar, Mapping) and 'lidar2ego' in lidar:
+        check_array(lidar['lidar2ego'], f'{where}: lidar_points.lidar2ego',
+                    _POSE_SHAPE)
+    for cam, img in info['images'].items():
+        at = f"{where}: images[{cam!r}]"
+        cam2img = check_array(img['cam2img'], f'{at}.cam2img')
+        if cam2img.shape not in _CAM2IMG_SHAPES:
+            raise ValueError(f'{at}.cam2img: expected a 3x3 or 4x4 matrix, '
+                             f'got shape {list(cam2img.shape)}')
+        if not (cam2img[0, 0] > 0 and cam2img[1, 1] > 0):
+            raise ValueError(f'{at}.cam2img: the focal lengths fx, fy must be '
+                             f'> 0, got {cam2img[0, 0]}, {cam2img[1, 1]}')
+        for key in ('cam2ego', 'lidar2cam'):
+            check_array(img[key], f'{at}.{key}', _POSE_SHAPE)
+    instances = info['instances']
+    if not instances:
+        return
+    try:
+        boxes = np.array([i['bbox_3d'] for i in instances], np.float64)
+        velocity = np.array([i['velocity'] for i in instances], np.float64)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{where}: every instance's bbox_3d must hold 7 "
+                         f'numbers and velocity 2 ({err})') from None
+    if boxes.ndim != 2 or boxes.shape[1] not in (7, 9):
+        raise ValueError(f'{where}: instances bbox_3d must be 7 numbers (x, y, '
+                         'z, l, w, h, yaw) each, got shape '
+                         f'{list(boxes.shape)}')
+    if velocity.ndim != 2 or velocity.shape[1] != 2:
+        raise ValueError(f'{where}: instances velocity must be 2 numbers each, '
+                         f'got shape {list(velocity.shape)}')
+    for key, bad, expected in (
+            ('bbox_3d', ~np.isfinite(boxes).all(1), 'finite numbers'),
+            ('bbox_3d', ~(boxes[:, 3:6] > 0).all(1),
+             'sizes l, w, h > 0'),
+            ('velocity', np.isinf(velocity).any(1),
+             'finite numbers (or NaN for unknown)')):
+        if bad.any():
+            k = int(np.flatnonzero(bad)[0])
+            raise ValueError(f'{where}: instances[{k}].{key} must be '
+                             f'{expected}, got {instances[k][key]!r}')
+    for k, inst in enumerate(instances):
+        check_integer(inst['bbox_label_3d'],
+                      f'{where}: instances[{k}].bbox_label_3d', low=-1)
 
 
 def load_infos(path: Union[str, os.PathLike]) -> Dict[str, Any]:

@@ -33,16 +33,14 @@ from tqdm import tqdm
 from iabev_plugin.structures.classes import (CAMERA_NAMES, CATEGORY_TO_CLASS,
                                              NUSCENES_CLASSES)
 from iabev_plugin.utils.io import atomic_paths
-from iabev_plugin.utils.validation import check_output_dir, read_json
-from .infos import BOX_CONVENTION, INFO_VERSION, database_source
+from iabev_plugin.utils.validation import (check_array, check_output_dir,
+                                           read_json)
+# NUSCENES_TABLES: the tables the devkit's ``NuScenes`` loads
+from .infos import (BOX_CONVENTION, INFO_VERSION, NUSCENES_TABLES,
+                    database_source)
 
 PathLike = Union[str, os.PathLike]
 
-# The tables the devkit's ``NuScenes`` loads (``NuScenes.table_names``).
-NUSCENES_TABLES: Tuple[str, ...] = (
-    'attribute', 'calibrated_sensor', 'category', 'ego_pose', 'instance',
-    'log', 'map', 'sample', 'sample_annotation', 'sample_data', 'scene',
-    'sensor', 'visibility')
 
 # Devkit split names per database version, and the name of the output file
 # each one goes to (``{prefix}_infos_{file}.pkl``).
@@ -76,10 +74,29 @@ _BOX_EDGES = np.array([[0, 1], [1, 2], [2, 3], [3, 0],
 def pose_matrix(record: dict) -> np.ndarray:
     """4x4 float64 ``sensor2ego`` / ``ego2global`` of a calibrated_sensor or
     ego_pose record (``translation`` + ``rotation`` quaternion w, x, y, z)."""
+    where = f"record {record.get('token', '?')}"
+    check_pose_record(record, where)
     mat = np.eye(4)
     mat[:3, :3] = Quaternion(record['rotation']).rotation_matrix
     mat[:3, 3] = record['translation']
     return mat
+
+
+def check_pose_record(record: dict, where: str) -> None:
+    """``translation`` (3 finite numbers) and ``rotation`` (a finite
+    quaternion w, x, y, z of non-zero norm) of a calibrated_sensor /
+    ego_pose / sample_annotation record.
+
+    Raises:
+        ValueError: naming the record and the field.
+    """
+    for key, width in (('translation', 3), ('rotation', 4)):
+        if key not in record:
+            raise KeyError(f'{where} lacks {key!r}')
+        arr = check_array(record[key], f'{where}: {key}', (width,))
+        if key == 'rotation' and not np.abs(arr).sum() > 0:
+            raise ValueError(f'{where}: rotation must be a quaternion of '
+                             f'non-zero norm, got {record[key]!r}')
 
 
 def rigid_inverse(mat: np.ndarray) -> np.ndarray:
@@ -260,6 +277,14 @@ def _instances(nusc, sample: dict, lidar2global: np.ndarray
     instances, global_boxes = [], []
     for ann_token in sample['anns']:
         ann = nusc.get('sample_annotation', ann_token)
+        where = f'sample_annotation {ann_token}'
+        check_pose_record(ann, where)
+        if 'size' not in ann:
+            raise KeyError(f"{where} lacks 'size'")
+        size = check_array(ann['size'], f'{where}: size', (3,))
+        if not (size > 0).all():
+            raise ValueError(f'{where}: size (w, l, h) must be > 0, got '
+                             f"{ann['size']!r}")
         box = nusc.get_box(ann_token)                      # global frame
         global_boxes.append(nusc.get_box(ann_token))
         box.rotate(rot_g2l)                                 # about the origin
@@ -303,10 +328,11 @@ def _camera(nusc, root: Path, sample: dict, cam: str,
                        f'camera {cam} (expected all of {CAMERA_NAMES})')
     sd = nusc.get('sample_data', sample['data'][cam])
     calib = nusc.get('calibrated_sensor', sd['calibrated_sensor_token'])
-    cam2img = np.asarray(calib['camera_intrinsic'], dtype=np.float64)
-    if cam2img.shape != (3, 3):
-        raise ValueError(f"calibrated_sensor {calib['token']} ({cam}): "
-                         f'camera_intrinsic must be 3x3, got {cam2img.shape}')
+    where = f"calibrated_sensor {calib['token']} ({cam}): camera_intrinsic"
+    cam2img = check_array(calib['camera_intrinsic'], where, (3, 3))
+    if not (cam2img[0, 0] > 0 and cam2img[1, 1] > 0):
+        raise ValueError(f'{where}: the focal lengths fx, fy must be > 0, '
+                         f'got {cam2img[0, 0]}, {cam2img[1, 1]}')
     size = (int(sd.get('width') or 0), int(sd.get('height') or 0))
     if min(size) <= 0:
         raise ValueError(f"sample_data {sd['token']} ({cam}): width/height "

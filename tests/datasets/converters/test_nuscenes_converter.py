@@ -22,7 +22,8 @@ from iabev_plugin.datasets.converters import create_nuscenes_infos, load_infos
 from iabev_plugin.datasets.converters.infos import (CAM_INSTANCE_KEYS,
                                                     IMAGE_KEYS, INFO_KEYS,
                                                     INSTANCE_KEYS,
-                                                    calibration_fingerprint)
+                                                    calibration_fingerprint,
+                                                    tables_fingerprint)
 from iabev_plugin.structures.boxes import transform_boxes
 from iabev_plugin.structures.classes import CAMERA_NAMES, NUSCENES_CLASSES
 
@@ -87,11 +88,13 @@ def test_layout_and_splits(nusc, infos):
     for split, data in infos.items():
         meta = data['metainfo']
         assert meta == {
-            'dataset': 'nuscenes', 'version': nusc.version, 'info_version': '1.2',
+            'dataset': 'nuscenes', 'version': nusc.version, 'info_version': '1.3',
             'categories': {c: i for i, c in enumerate(NUSCENES_CLASSES)},
             'box_convention': 'gravity_center',
             'source': {'database_version': nusc.version,
                        'calibration_fingerprint': calibration_fingerprint(
+                           Path(nusc.dataroot) / nusc.version),
+                       'tables_fingerprint': tables_fingerprint(
                            Path(nusc.dataroot) / nusc.version)}}
         # Every key frame of every scene of the devkit split, nothing else.
         names = set(splits[split])
