@@ -580,3 +580,28 @@ def check_uncompressed_rle(seg: Any, where: str,
         raise ValueError(f'{where}: RLE runs cover {sum(counts)} pixels, the '
                          f'mask size {[h, w]} has {h * w}')
     return h, w
+
+
+# How far from orthonormal a stored rotation may be (float32 round trips of
+# real nuScenes poses stay below 1e-6).
+RIGID_ATOL = 1e-3
+
+
+def check_rigid(value: Any, where: str) -> np.ndarray:
+    """A finite 4x4 rigid transform: a rotation (orthonormal, determinant
+    +1, within :data:`RIGID_ATOL`) and a translation, last row
+    ``[0, 0, 0, 1]``.
+
+    Raises:
+        ValueError: naming ``where`` and what is wrong.
+    """
+    mat = check_array(value, where, (4, 4))
+    if not np.allclose(mat[3], [0, 0, 0, 1], atol=RIGID_ATOL):
+        raise ValueError(f'{where}: expected a rigid 4x4 transform with last '
+                         f'row [0, 0, 0, 1], got {mat[3].tolist()}')
+    rot = mat[:3, :3]
+    if not (np.allclose(rot.T @ rot, np.eye(3), atol=RIGID_ATOL)
+            and np.linalg.det(rot) > 0):
+        raise ValueError(f'{where}: expected a rigid 4x4 transform, its 3x3 '
+                         'rotation is not orthonormal with determinant +1')
+    return mat

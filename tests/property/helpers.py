@@ -96,6 +96,14 @@ def check_outcome(result: CliResult, *, expect_ok: bool,
         assert name in message, f'{name!r} not named in {message!r} ({case})'
 
 
+class Base(dict):
+    """A fixture's content, with a short repr in Hypothesis' reports (it
+    prints every argument of a failing example)."""
+
+    def __repr__(self) -> str:
+        return f'<{", ".join(self)}>'
+
+
 # Values a mutation puts where a number / vector / string was.
 def bad_scalars() -> list:
     return [float('nan'), float('inf'), float('-inf'), None, 'abc', '', [],

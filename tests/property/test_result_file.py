@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 from hypothesis import given, strategies as st
 
-from helpers import bad_scalars, check_outcome, checksums, run_cli
+from helpers import Base, bad_scalars, check_outcome, checksums, run_cli
 
 FIELDS = {'translation': 3, 'size': 3, 'rotation': 4, 'velocity': 2}
 DETECTION_NAMES = ('car', 'truck', 'bus', 'trailer', 'construction_vehicle',
@@ -94,7 +94,7 @@ def base(synthetic_infos, tmp_path_factory):
     present = {DN[gt.label[k]] for k in kept}
     for name in present:       # independent oracle: perfect boxes, AP 1
         assert summary['mean_dist_aps'][name] == pytest.approx(1.0)
-    return dict(doc=doc, summary=summary, infos=synthetic_infos['val'])
+    return Base(doc=doc, summary=summary, infos=synthetic_infos['val'])
 
 
 vector_values = st.one_of(

@@ -236,12 +236,11 @@ def validate_infos(infos: Any, name: str = 'infos',
 
 
 # Matrices of an info and their shapes (docs/architecture.md, "Info file").
-_POSE_SHAPE = (4, 4)
 _CAM2IMG_SHAPES = ((3, 3), (4, 4))
 
 
 def check_info_values(info: Mapping[str, Any], where: str) -> None:
-    """The numbers of one info: finite 4x4 ``ego2global`` /
+    """The numbers of one info: rigid 4x4 ``ego2global`` /
     ``lidar_points.lidar2ego`` / ``cam2ego`` / ``lidar2cam``, a finite
     ``cam2img`` (3x3 or 4x4) with positive focal lengths, a finite
     timestamp, and per instance a finite ``bbox_3d`` of 7 (or 9) numbers
@@ -255,14 +254,13 @@ def check_info_values(info: Mapping[str, Any], where: str) -> None:
         ValueError / KeyError: naming ``where``, the key and the expectation.
     """
     from iabev_plugin.utils.validation import (check_array, check_integer,
-                                               check_number)
+                                               check_number, check_rigid)
     import numpy as np
     check_number(info['timestamp'], f'{where}: timestamp')
-    check_array(info['ego2global'], f'{where}: ego2global', _POSE_SHAPE)
+    check_rigid(info['ego2global'], f'{where}: ego2global')
     lidar = info['lidar_points']
     if isinstance(lidar, Mapping) and 'lidar2ego' in lidar:
-        check_array(lidar['lidar2ego'], f'{where}: lidar_points.lidar2ego',
-                    _POSE_SHAPE)
+        check_rigid(lidar['lidar2ego'], f'{where}: lidar_points.lidar2ego')
     for cam, img in info['images'].items():
         at = f"{where}: images[{cam!r}]"
         cam2img = check_array(img['cam2img'], f'{at}.cam2img')
@@ -273,7 +271,7 @@ def check_info_values(info: Mapping[str, Any], where: str) -> None:
             raise ValueError(f'{at}.cam2img: the focal lengths fx, fy must be '
                              f'> 0, got {cam2img[0, 0]}, {cam2img[1, 1]}')
         for key in ('cam2ego', 'lidar2cam'):
-            check_array(img[key], f'{at}.{key}', _POSE_SHAPE)
+            check_rigid(img[key], f'{at}.{key}')
     instances = info['instances']
     if not instances:
         return
