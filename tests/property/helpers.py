@@ -104,6 +104,17 @@ class Base(dict):
         return f'<{", ".join(self)}>'
 
 
+def examples(ci: int):
+    """``@settings`` of a slow property: ``ci`` examples in the ci profile,
+    the profile's own number otherwise (``deep``)."""
+    import os
+
+    from hypothesis import settings
+    if os.environ.get('IABEV_HYPOTHESIS_PROFILE', 'ci') == 'ci':
+        return settings(max_examples=ci)
+    return settings()
+
+
 # Values a mutation puts where a number / vector / string was.
 def bad_scalars() -> list:
     return [float('nan'), float('inf'), float('-inf'), None, 'abc', '', [],
