@@ -164,3 +164,25 @@ def test_guard_keeps_the_schedulers_step_counter(tmp_path, recwarn):
     runner.train()
     assert not [w for w in recwarn if 'overridden' in str(w.message)]
     assert getattr(vars(runner.optim_wrapper)['step'], '_with_counter', False)
+
+
+def test_a_run_whose_every_iteration_was_skipped_fails(tmp_path):
+    """3 iterations, all non-finite, within max_skipped_steps=3: nothing was
+    trained, so no 'iter_3.pth' of the initial weights and no exit 0."""
+    model = _Model(bad={1: 'loss', 2: 'loss', 3: 'loss'})
+    runner = _runner(tmp_path, model, max_iters=3, max_skipped_steps=3,
+                     interval=3)
+    with pytest.raises(NonFiniteLossError,
+                       match=r'all 3 iteration\(s\) of this run were '
+                             r'non-finite.*never updated'):
+        runner.train()
+    assert not list(tmp_path.glob('*.pth'))
+
+
+def test_a_run_with_one_good_iteration_saves(tmp_path):
+    """The control: 2 of 3 skipped, one step taken: the checkpoint is saved."""
+    model = _Model(bad={1: 'loss', 2: 'loss'})
+    runner = _runner(tmp_path, model, max_iters=3, max_skipped_steps=3,
+                     interval=3)
+    runner.train()
+    assert [p.name for p in tmp_path.glob('*.pth')] == ['iter_3.pth']
