@@ -188,6 +188,8 @@ def check_config_values(cfg: Config) -> None:
       flips every gradient), ``norm_type`` > 0; optimizer ``lr`` /
       ``weight_decay`` / ``eps`` finite and >= 0, ``momentum`` in [0, 1],
       each of ``betas`` in [0, 1);
+    * ``model.data_preprocessor`` ``mean`` finite, ``std`` finite and > 0
+      (a zero std makes every input infinite: every step is skipped);
     * ``randomness.seed`` an integer >= 0 (or None);
     * the data loaders' ``batch_size`` >= 1 and ``num_workers`` >= 0
       integers.
@@ -234,6 +236,20 @@ def check_config_values(cfg: Config) -> None:
                     raise ValueError(f'{prefix}.optimizer.betas[{i}]: '
                                      f'expected a number in [0, 1), got '
                                      f'{beta!r}')
+    preprocessor = (cfg.get('model') or {}).get('data_preprocessor')
+    if isinstance(preprocessor, dict):
+        for key in ('mean', 'std'):
+            if preprocessor.get(key) is None:
+                continue
+            values = preprocessor[key]
+            where = f'model.data_preprocessor.{key}'
+            if not isinstance(values, (list, tuple)):
+                values = [values]
+            for i, v in enumerate(values):
+                number = check_number(v, f'{where}[{i}]')
+                if key == 'std' and number <= 0:
+                    raise ValueError(f'{where}[{i}]: expected a number > 0 '
+                                     f'(images are divided by it), got {v!r}')
     randomness = cfg.get('randomness')
     if isinstance(randomness, dict) and randomness.get('seed') is not None:
         check_integer(randomness['seed'], 'randomness.seed', low=0)

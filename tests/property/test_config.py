@@ -38,6 +38,8 @@ KEYS = {
 
 def spec_valid(key: str, value) -> bool:
     kind, low, inclusive = KEYS[key]
+    if key == 'randomness.seed' and value is None:
+        return True                    # mmengine draws a seed
     if isinstance(value, bool):
         return False
     if kind == 'integer':

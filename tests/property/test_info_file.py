@@ -42,8 +42,13 @@ def spec_valid(field: str, value) -> bool:
         return bool(np.allclose(arr[3], [0, 0, 0, 1], atol=1e-3)
                     and np.allclose(rot.T @ rot, np.eye(3), atol=1e-3)
                     and np.linalg.det(rot) > 0)
+    if field in ('bbox_3d', 'velocity') and not (
+            isinstance(value, list) and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool)
+                for v in value)):
+        return False
     if field == 'bbox_3d':
-        return arr.shape in ((7,), (9,)) and bool(np.isfinite(arr).all()) \
+        return arr.shape == (7,) and bool(np.isfinite(arr).all()) \
             and bool((arr[3:6] > 0).all())
     if field == 'velocity':
         return arr.shape == (2,) and not np.isinf(arr).any()

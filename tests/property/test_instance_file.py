@@ -119,4 +119,5 @@ def test_one_result(tmp_path_factory, seg_valid, score, bbox):
                                      {'size': seg['size'],
                                       'counts': seg['counts'].encode()})
         np.testing.assert_array_equal(got, want)
-        assert math.isclose(entry['score'], score)
+        # the file keeps 4 decimals of a score
+        assert math.isclose(entry['score'], score, abs_tol=5e-5)

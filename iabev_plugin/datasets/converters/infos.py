@@ -237,13 +237,15 @@ def validate_infos(infos: Any, name: str = 'infos',
 
 # Matrices of an info and their shapes (docs/architecture.md, "Info file").
 _CAM2IMG_SHAPES = ((3, 3), (4, 4))
+# bbox_3d: (x, y, z, l, w, h, yaw), LiDAR frame, gravity centre.
+BOX_WIDTH = 7
 
 
 def check_info_values(info: Mapping[str, Any], where: str) -> None:
     """The numbers of one info: rigid 4x4 ``ego2global`` /
     ``lidar_points.lidar2ego`` / ``cam2ego`` / ``lidar2cam``, a finite
     ``cam2img`` (3x3 or 4x4) with positive focal lengths, a finite
-    timestamp, and per instance a finite ``bbox_3d`` of 7 (or 9) numbers
+    timestamp, and per instance a finite ``bbox_3d`` of 7 numbers
     with sizes > 0, a 2-vector ``velocity`` (NaN = unknown, as nuScenes
     has it; never infinite) and an integer label.
 
@@ -275,19 +277,19 @@ def check_info_values(info: Mapping[str, Any], where: str) -> None:
     instances = info['instances']
     if not instances:
         return
-    try:
-        boxes = np.array([i['bbox_3d'] for i in instances], np.float64)
-        velocity = np.array([i['velocity'] for i in instances], np.float64)
-    except (TypeError, ValueError) as err:
-        raise ValueError(f"{where}: every instance's bbox_3d must hold 7 "
-                         f'numbers and velocity 2 ({err})') from None
-    if boxes.ndim != 2 or boxes.shape[1] not in (7, 9):
-        raise ValueError(f'{where}: instances bbox_3d must be 7 numbers (x, y, '
-                         'z, l, w, h, yaw) each, got shape '
-                         f'{list(boxes.shape)}')
-    if velocity.ndim != 2 or velocity.shape[1] != 2:
-        raise ValueError(f'{where}: instances velocity must be 2 numbers each, '
-                         f'got shape {list(velocity.shape)}')
+    for key, width, meaning in (('bbox_3d', BOX_WIDTH, '(x, y, z, l, w, h, '
+                                 'yaw)'), ('velocity', 2, '(vx, vy)')):
+        for k, inst in enumerate(instances):
+            value = inst[key]
+            if not isinstance(value, (list, tuple, np.ndarray)) or \
+                    len(value) != width or not all(
+                        isinstance(v, (int, float, np.number))
+                        and not isinstance(v, bool) for v in value):
+                raise ValueError(f'{where}: instances[{k}].{key} must be '
+                                 f'{width} numbers {meaning}, got '
+                                 f'{str(value)[:80]}')
+    boxes = np.array([i['bbox_3d'] for i in instances], np.float64)
+    velocity = np.array([i['velocity'] for i in instances], np.float64)
     for key, bad, expected in (
             ('bbox_3d', ~np.isfinite(boxes).all(1), 'finite numbers'),
             ('bbox_3d', ~(boxes[:, 3:6] > 0).all(1),
