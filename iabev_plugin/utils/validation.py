@@ -468,6 +468,10 @@ def check_number(value: Any, where: str, low: Optional[float] = None,
     Raises:
         ValueError: naming ``where`` and the value.
     """
+    if isinstance(value, (str, bytes)):
+        # float('0.9') works, but a quoted number in a file is a type error
+        raise ValueError(f'{where}: expected a number, got the string '
+                         f'{value!r}')
     try:
         number = float(value)
     except (TypeError, ValueError):

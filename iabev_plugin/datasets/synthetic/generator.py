@@ -426,6 +426,10 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
                          f'{num_cams}')
     if len(image_size) != 2 or min(image_size) < 16:
         raise ValueError(f'image_size: expected (H, W) >= 16, got {image_size}')
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or \
+            not 0 <= seed < 2 ** 32:
+        # numpy's own message names neither the flag nor the range
+        raise ValueError(f'seed: expected an integer in [0, 2**32), got {seed!r}')
     if num_val_scenes is None:
         num_val_scenes = default_num_val_scenes(num_scenes)
     if not 0 <= num_val_scenes <= num_scenes:
