@@ -15,7 +15,7 @@ _COMMON = dict(deadline=None, database=None, print_blob=True,
                                       HealthCheck.function_scoped_fixture,
                                       HealthCheck.data_too_large,
                                       HealthCheck.filter_too_much])
-settings.register_profile('ci', derandomize=True, max_examples=12, **_COMMON)
+settings.register_profile('ci', derandomize=True, max_examples=20, **_COMMON)
 settings.register_profile('deep', derandomize=False, max_examples=300,
                           **_COMMON)
 settings.load_profile(os.environ.get('IABEV_HYPOTHESIS_PROFILE', 'ci'))
