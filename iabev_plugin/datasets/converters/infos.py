@@ -280,6 +280,8 @@ def check_info_values(info: Mapping[str, Any], where: str) -> None:
     for key, width, meaning in (('bbox_3d', BOX_WIDTH, '(x, y, z, l, w, h, '
                                  'yaw)'), ('velocity', 2, '(vx, vy)')):
         for k, inst in enumerate(instances):
+            if key not in inst:
+                raise KeyError(f'{where}: instances[{k}] lacks {key!r}')
             value = inst[key]
             if not isinstance(value, (list, tuple, np.ndarray)) or \
                     len(value) != width or not all(
@@ -301,6 +303,8 @@ def check_info_values(info: Mapping[str, Any], where: str) -> None:
             raise ValueError(f'{where}: instances[{k}].{key} must be '
                              f'{expected}, got {instances[k][key]!r}')
     for k, inst in enumerate(instances):
+        if 'bbox_label_3d' not in inst:
+            raise KeyError(f"{where}: instances[{k}] lacks 'bbox_label_3d'")
         check_integer(inst['bbox_label_3d'],
                       f'{where}: instances[{k}].bbox_label_3d', low=-1)
 
