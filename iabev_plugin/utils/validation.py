@@ -516,7 +516,12 @@ def check_array(value: Any, where: str,
             non-finite element (its index and value).
     """
     try:
-        arr = np.asarray(value, dtype=np.float64)
+        raw = np.asarray(value)
+        # numpy turns '1.5' and True into numbers: in a file they are a
+        # type error (a quoted number, a flag in a matrix)
+        if raw.dtype.kind in 'USb':
+            raise TypeError
+        arr = raw.astype(np.float64)
     except (TypeError, ValueError):
         raise ValueError(f'{where}: expected numbers, got '
                          f'{str(value)[:80]}') from None

@@ -22,8 +22,9 @@ def test_check_array_names_shape_and_element():
         check_array([[1, 2, 3], [4, 5, 6]], 'cam2img', (3, 3))
     with pytest.raises(ValueError, match=r'element \[1, 0\] is nan'):
         check_array([[1, 2], [math.nan, 4]], 'm', (2, 2))
-    with pytest.raises(ValueError, match='expected numbers'):
-        check_array([['a', 'b']], 'm')
+    for bad in ([['a', 'b']], ['1', '0'], [True, False], [[1, 2], [3]]):
+        with pytest.raises(ValueError, match='expected numbers'):
+            check_array(bad, 'm')
     assert np.isnan(check_array([math.nan], 'v', finite=False)[0])
 
 
