@@ -185,7 +185,7 @@ def _coco_images(**over):
 
 def _coco_result(**over):
     r = {'image_id': 1, 'category_id': 3, 'score': 0.8,
-         'segmentation': {'size': [4, 6], 'counts': '8240Q1'},
+         'segmentation': {'size': [4, 6], 'counts': '9220003'},   # m[1:3, 2:5]
          'bbox': [2, 1, 3, 2]}
     r.update(over)
     return r
@@ -515,8 +515,8 @@ CASES: List[Case] = [
       lambda c: _browse(c, '--index', '999'), ['--index', '999']),
     C('br-index-negative', 'browse', 'cli-numbers',
       lambda c: _browse(c, '--index', '-50'), ['--index', '-50']),
-    C('br-split-test-without-infos', 'browse', 'cli-numbers',
-      lambda c: _browse(c, '--split', 'test'), ['test']),
+    C('br-split-unknown', 'browse', 'cli-numbers',
+      lambda c: _browse(c, '--split', 'testing'), ['--split', 'testing']),
     C('br-cfg-options-unbalanced', 'browse', 'cfg-options',
       lambda c: _browse(c, '--cfg-options', 'model.x=[1,2'),
       ['--cfg-options', 'model.x'], note='parsing boundary: safety23'),

@@ -33,8 +33,8 @@ from tqdm import tqdm
 from iabev_plugin.structures.classes import (CAMERA_NAMES, CATEGORY_TO_CLASS,
                                              NUSCENES_CLASSES)
 from iabev_plugin.utils.io import atomic_paths
-from iabev_plugin.utils.validation import (check_array, check_output_dir,
-                                           read_json)
+from iabev_plugin.utils.validation import (check_array, check_number,
+                                           check_output_dir, read_json)
 # NUSCENES_TABLES: the tables the devkit's ``NuScenes`` loads
 from .infos import (BOX_CONVENTION, INFO_VERSION, NUSCENES_TABLES,
                     database_source)
@@ -346,7 +346,8 @@ def _camera(nusc, root: Path, sample: dict, cam: str,
         'cam2ego': cam2ego.tolist(),
         'lidar2cam': (global2cam @ lidar2global).tolist(),
         'sample_data_token': sd['token'],
-        'timestamp': sd['timestamp'] / US_PER_S,
+        'timestamp': check_number(sd['timestamp'], f"sample_data {sd['token']}"
+                                  ' timestamp') / US_PER_S,
     }
     return entry, global2cam, size
 
@@ -397,7 +398,7 @@ def _sample_info(nusc, root: Path, sample: dict, scene: dict) -> dict:
     return {
         'sample_idx': -1,
         'token': sample['token'],
-        'timestamp': sample['timestamp'] / US_PER_S,
+        'timestamp': sample['timestamp'] / US_PER_S,   # checked when sorted
         'scene_token': scene['token'],
         'scene_name': scene['name'],
         'prev_idx': -1,
@@ -420,6 +421,8 @@ def _scene_samples(nusc, scene: dict) -> List[dict]:
     samples, token = [], scene['first_sample_token']
     while token:
         sample = nusc.get('sample', token)
+        # checked before sorting: a string among numbers is a TypeError there
+        check_number(sample['timestamp'], f"sample {sample['token']} timestamp")
         samples.append(sample)
         token = sample['next']
     return sorted(samples, key=lambda s: s['timestamp'])
