@@ -209,7 +209,8 @@ def validate_infos(infos: Any, name: str = 'infos',
         missing = [k for k in INFO_KEYS if k not in info]
         if missing:
             raise KeyError(f'{where} lacks {missing}; {_RERUN}')
-        prev = info['prev_idx']
+        from iabev_plugin.utils.validation import check_integer
+        prev = check_integer(info['prev_idx'], f'{where}: prev_idx', low=-1)
         if prev != -1 and not 0 <= prev < len(data_list):
             raise ValueError(f'{where}: prev_idx {prev} is outside the '
                              f'data_list (length {len(data_list)})')
