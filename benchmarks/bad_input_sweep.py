@@ -968,7 +968,9 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument('--only', nargs='+', default=None,
                         help='run these cases only (names or fnmatch '
                         'patterns); the JSON is not written')
-    parser.add_argument('--out', default=str(OUT_JSON))
+    parser.add_argument('--out', default=None,
+                        help=f'result JSON (default {OUT_JSON.relative_to(REPO)}'
+                        '; with --only none unless given)')
     parser.add_argument('--keep', action='store_true',
                         help='keep the temporary folders')
     args = parser.parse_args(argv)
@@ -1005,7 +1007,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         if r['verdict'] != 'clear error':
             print(f"  {r['verdict']:<20} {r['case']}: {r['message'][:200]}"
                   + (f"  [{r['note']}]" if r['note'] else ''))
-    if args.only is None:
+    out = args.out or (str(OUT_JSON) if args.only is None else None)
+    if out is not None:
         record = dict(
             counts=counts, cases=len(rows), commands=sorted(
                 {r['command'] for r in rows}),
@@ -1015,12 +1018,12 @@ def main(argv: Optional[List[str]] = None) -> int:
                 cpu_count=os.cpu_count(), platform=platform.platform(),
                 load_average=os.getloadavg()),
             note='timings from a shared, busy machine',
+            only=args.only,
             rules=__doc__.split('Verdict rules')[1].split('Run (')[0].strip(),
             rows=rows)
-        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(record, indent=1, default=str)
-                                  + '\n')
-        print(f'written {args.out}')
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(json.dumps(record, indent=1, default=str) + '\n')
+        print(f'written {out}')
     return 0
 
 
