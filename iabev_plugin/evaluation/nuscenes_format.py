@@ -276,6 +276,9 @@ def load_results_json(path: PathLike) -> Tuple[Dict[str, List[dict]], dict]:
                          'of boxes')
     if 'meta' not in data:
         raise KeyError(f"{path}: missing 'meta'")
+    if not isinstance(data['meta'], dict):
+        raise ValueError(f"{path}: 'meta' must be a dict (use_camera, "
+                         f"use_lidar, ...), got {type(data['meta']).__name__}")
     return data['results'], data['meta']
 
 
@@ -342,6 +345,17 @@ def results_to_arrays(results: Mapping[str, List[dict]],
     except KeyError as err:
         raise ValueError(f"{name}: unknown attribute_name {err}; expected '' "
                          f'or one of {ATTRIBUTE_NAMES}') from err
+    # numpy would read '1.5' and True as numbers: a quoted number in a
+    # results file is a type error
+    for i, r in enumerate(recs):
+        for key in ('translation', 'size', 'rotation', 'velocity',
+                    'detection_score'):
+            value = r[key]
+            items = value if isinstance(value, (list, tuple)) else [value]
+            if any(isinstance(v, (str, bytes, bool)) for v in items):
+                raise ValueError(f'{name}: box {i} of sample '
+                                 f"{r['sample_token']}: {key} must hold "
+                                 f'numbers, got {value!r}'[:300])
     try:
         translation = np.array([r['translation'] for r in recs], np.float64)
         size = np.array([r['size'] for r in recs], np.float64)
