@@ -881,6 +881,10 @@ def make_shared(root: Path) -> dict:
 def run_case(case: Case, shared: dict, work: Path) -> dict:
     sb = work / case.name
     sb.mkdir(parents=True)
+    if case.command in ('demo', 'ablate'):
+        # their default configs are paths relative to the repository
+        # (configs/...); the case runs in its own folder
+        (sb / 'configs').symlink_to(REPO / 'configs')
     ctx = Ctx(sb, shared)
     start = time.perf_counter()
     try:
