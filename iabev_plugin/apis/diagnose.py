@@ -17,7 +17,6 @@ def diagnose_stereo(config: str, checkpoint: str, data_root: Optional[str] = Non
     return the stereo diagnostics per split (all / static / moving)."""
     from mmengine.dataset import pseudo_collate
     from mmengine.registry import DefaultScope
-    from mmengine.runner import load_checkpoint
 
     from iabev_plugin.apis.demo import set_data_root
     from iabev_plugin.evaluation.stereo_diagnostics import StereoDiagnostics
@@ -37,8 +36,14 @@ def diagnose_stereo(config: str, checkpoint: str, data_root: Optional[str] = Non
         dataset = DATASETS.build(cfg.test_dataloader.dataset)
     if getattr(model, 'stereo', None) is None:
         raise ValueError(f'{config}: the model has no stereo (SBL) to diagnose')
-    load_checkpoint(model, checkpoint, map_location='cpu', strict=True,
-                    logger='silent')
+    # the checked loader: NaN / negative-variance weights, int keys and
+    # missing keys are named errors (mmengine's would diagnose NaN weights)
+    from iabev_plugin.utils.validation import (checkpoint_state_dict,
+                                               load_state_dict_checked,
+                                               read_checkpoint)
+    state = checkpoint_state_dict(read_checkpoint(checkpoint, 'cpu'),
+                                  checkpoint)
+    load_state_dict_checked(model, state, checkpoint, strict=True)
     model.eval()
     diag = StereoDiagnostics(model.view_transformer.depth_bins)
     total = len(dataset) if max_samples is None else min(len(dataset),
