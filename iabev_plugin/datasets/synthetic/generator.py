@@ -439,6 +439,10 @@ def make_synthetic_world(out_dir: PathLike, num_scenes: int = 10, samples_per_sc
         raise ValueError(f'num_cams: expected 1..{len(CAMERA_NAMES)}, got '
                          f'{num_cams}')
     check_image_size(image_size)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or \
+            not 0 <= seed < 2 ** 32:
+        # numpy's own message names neither the flag nor the range
+        raise ValueError(f'seed: expected an integer in [0, 2**32), got {seed!r}')
     if num_val_scenes is None:
         num_val_scenes = default_num_val_scenes(num_scenes)
     if not 0 <= num_val_scenes <= num_scenes:
