@@ -114,10 +114,14 @@ def test_make_synthetic_flags(tmp_path_factory, scenes, samples, cams, h, w):
             '--samples-per-scene', samples, '--cams', cams, '--image-size',
             h, w, '--no-progress']
     ok = scenes >= 1 and samples >= 1 and 1 <= cams <= 6 and min(h, w) >= 16
-    bad = [n for n, v in (('num_scenes', scenes >= 1),
-                          ('samples_per_scene', samples >= 1),
-                          ('num_cams', 1 <= cams <= 6),
-                          ('image_size', min(h, w) >= 16)) if not v]
+    # each parameter by its name in the generator or by its flag (the CLI
+    # checks the flags' ranges as it parses them)
+    bad = [n for n, v in ((('num_scenes', '--scenes'), scenes >= 1),
+                          (('samples_per_scene', '--samples-per-scene'),
+                           samples >= 1),
+                          (('num_cams', '--cams'), 1 <= cams <= 6),
+                          (('image_size', '--image-size'), min(h, w) >= 16))
+           if not v]
     result = run_cli(argv)
     check_outcome(result, expect_ok=ok, names=[],
                   before={}, after=checksums([tmp]),
@@ -130,5 +134,5 @@ def test_make_synthetic_flags(tmp_path_factory, scenes, samples, cams, h, w):
     else:
         # the message names one of the out-of-range parameters
         message = (result.error_lines or [result.err])[0]
-        assert any(n in message or n.replace('_', '-') in message
-                   for n in bad), (bad, message)
+        assert any(name in message or flag in message
+                   for name, flag in bad), (bad, message)
