@@ -59,13 +59,13 @@ test_pipeline = ([dict(t, **ida_aug_conf) if t.type == 'iabev.ImageAug3D'
 # pass (no restart, no sleep): DefaultSampler is what it needs there.
 train_dataloader = dict(
     batch_size=1, num_workers=0, persistent_workers=False,
-    sampler=dict(_delete_=True, type='InfiniteSampler', shuffle=True),
+    sampler=dict(_delete_=True, type='mmengine.InfiniteSampler', shuffle=True),
     dataset=dict(data_root=data_root,
                  ann_file=train_ann_file,
                  pipeline=train_pipeline))
 test_dataloader = dict(
     batch_size=1, num_workers=0, persistent_workers=False,
-    sampler=dict(_delete_=True, type='DefaultSampler', shuffle=False),
+    sampler=dict(_delete_=True, type='mmengine.DefaultSampler', shuffle=False),
     dataset=dict(data_root=data_root,
                  ann_file=val_ann_file,
                  pipeline=test_pipeline))
