@@ -26,6 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -139,10 +140,17 @@ def runs(synthetic_infos, tmp_path_factory):
     return dict(proc=proc, after_a=after_a, resumed=resumed, fresh=fresh)
 
 
+# a line of the training run's progress bar (engine/console.py; on stderr,
+# closed before the error line is printed): progress, not an error
+_BAR = re.compile(r'^.* train: +\d+%\|')
+
+
 def _job_errors(stderr: str) -> list:
-    """The stderr lines of each job (mmengine logs go to stdout)."""
+    """The stderr lines of each job (mmengine logs go to stdout) but the
+    progress bar's."""
     jobs = stderr.split('--- end of job\n')[:-1]
-    return [[ln for ln in j.strip().splitlines() if ln.strip()] for j in jobs]
+    return [[ln for ln in j.strip().splitlines()
+             if ln.strip() and not _BAR.match(ln)] for j in jobs]
 
 
 def test_interrupt_and_full_disk_during_a_checkpoint_write(runs):
