@@ -10,7 +10,10 @@ PKG = Path(__file__).resolve().parents[1] / 'iabev_plugin'
 RANK = {'registry': 0, 'utils': 0, 'structures': 0, 'ops': 0,
         'datasets': 1, 'models': 1, 'evaluation': 1, 'visualization': 1,
         'engine': 2,
-        'apis': 3, 'commands': 3, 'cli': 3, 'deploy': 3, '__main__': 3}
+        'apis': 3, 'commands': 3, 'cli': 3, 'deploy': 3, '__main__': 3,
+        # opt-in glue for mmdet3d on mmcv-lite: imports none of ours, and
+        # nothing of ours imports it
+        'compat': 3}
 ALLOWED = {
     ('models/backbones/pretrained.py', 'engine.checkpoint'):
         'one torch.load(weights_only=True) allow-list for every checkpoint read',
@@ -19,6 +22,9 @@ ALLOWED = {
         'function)',
     ('utils/config.py', 'engine.runner'):
         'build_runner builds the CheckedRunner (inside the function)',
+    ('utils/config.py', 'engine.console'):
+        'build_runner adds the console progress hook to the runner it builds '
+        '(inside the function)',
     ('evaluation/nuscenes_metric.py', 'datasets.converters.infos'):
         'the metric reads info files through their one validating reader',
     ('evaluation/nuscenes_metric.py', 'datasets.converters.nuscenes_converter'):

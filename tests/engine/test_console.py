@@ -18,8 +18,12 @@ from iabev_plugin.engine.runner import CheckedRunner
 
 @pytest.fixture(autouse=True)
 def _restore_verbose():
+    # the library defaults before (a command run in-process earlier in the
+    # session, e.g. with --no-progress, leaves its choice) and after
+    console.set_verbose(True)
+    console.set_bars(True)
     yield
-    console.set_verbose(True)        # the library defaults
+    console.set_verbose(True)
     console.set_bars(True)
 
 
