@@ -70,7 +70,7 @@ def build(config: str, data_root: str):
 
     def make_wrapper(net, dtype):
         opt_cfg = dict(cfg.optim_wrapper.optimizer)
-        if opt_cfg.pop('type') != 'AdamW':
+        if opt_cfg.pop('type').split('.')[-1] != 'AdamW':
             raise ValueError(f'{config}: the benchmark expects AdamW')
         with DefaultScope.overwrite_default_scope('iabev'):
             return OPTIM_WRAPPERS.build(dict(
