@@ -230,7 +230,8 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
     runner, result = train_then_test(
         config, work_dir, data_root, seed=seed, iters=iters,
         load_from=load_from, cfg_options=cfg_options,
-        grad_diagnostics_interval=interval)
+        grad_diagnostics_interval=interval,
+        grad_diagnostics_first_iter=iters is None)
     log_file = getattr(runner.logger, 'log_file', None)
     t0 = time.time()
     pictures = _draw_pictures(runner, Path(work_dir), num_pictures) \

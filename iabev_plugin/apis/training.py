@@ -41,7 +41,8 @@ def train_then_test(config: str, work_dir: str, data_root: str, *,
                     prepare: Optional[Callable[[Any], None]] = None,
                     test: bool = True,
                     grad_diagnostics_interval: Union[
-                        None, int, Callable[[int], int]] = None
+                        None, int, Callable[[int], int]] = None,
+                    grad_diagnostics_first_iter: bool = True
                     ) -> Tuple[Any, Dict[str, Any]]:
     """Train ``config`` on the world at ``data_root``, test it once.
 
@@ -66,6 +67,7 @@ def train_then_test(config: str, work_dir: str, data_root: str, *,
             :class:`~iabev_plugin.engine.diagnostics.GradientDiagnosticsHook`
             at this interval, or at ``f(max_iters)`` for a callable (None:
             none).
+        grad_diagnostics_first_iter: the hook also measures at iteration 1.
 
     Returns:
         ``(runner, result)``: the trained runner (its model is the trained
@@ -89,7 +91,12 @@ def train_then_test(config: str, work_dir: str, data_root: str, *,
         cfg.train_cfg.max_iters = int(iters)
         cfg.param_scheduler = fine_tune_schedule(int(iters))
     max_iters = int(cfg.train_cfg.max_iters)
+    # no val pass during training: mmengine's loop also validates at the
+    # last iteration whatever val_interval says, which here only repeats
+    # the test pass below (10-13 s per run on 2 cores); val_begin past the
+    # end turns that off
     cfg.train_cfg.val_interval = max_iters + 1
+    cfg.train_cfg.val_begin = max_iters + 1
     cfg.default_hooks.checkpoint = dict(type='CheckpointHook', interval=max_iters,
                                         by_epoch=False, max_keep_ckpts=1)
     if callable(grad_diagnostics_interval):
@@ -97,7 +104,8 @@ def train_then_test(config: str, work_dir: str, data_root: str, *,
     if grad_diagnostics_interval:
         cfg.custom_hooks = list(cfg.get('custom_hooks', None) or []) + [
             dict(type='iabev.GradientDiagnosticsHook',
-                 interval=int(grad_diagnostics_interval))]
+                 interval=int(grad_diagnostics_interval),
+                 first_iter=bool(grad_diagnostics_first_iter))]
     if load_from is not None:
         cfg.load_from = load_from
         cfg.load_strict = False

@@ -90,19 +90,24 @@ class GradientDiagnosticsHook(Hook):
     """Log per-loss, per-module-group gradient norms and the clip factor.
 
     Args:
-        interval: every this many training iterations (and at iteration 1).
+        interval: every this many training iterations (and at iteration 1
+            with ``first_iter``).
+        first_iter: also measure at iteration 1 (the gradients of the
+            initial weights); a short fine-tune (the demo's arms) measures
+            only at its end: each measurement is one backward per loss term.
         out_file: written into the work dir at the end of training (JSON:
             one record per measured iteration).
     """
 
     priority = 'LOW'
 
-    def __init__(self, interval: int = 50,
+    def __init__(self, interval: int = 50, first_iter: bool = True,
                  out_file: str = 'grad_diagnostics.json') -> None:
         if interval <= 0:
             raise ValueError(f'GradientDiagnosticsHook.interval: expected > 0, '
                              f'got {interval}')
         self.interval = int(interval)
+        self.first_iter = bool(first_iter)
         self.out_file = out_file
         self.history: List[dict] = []
 
@@ -114,7 +119,8 @@ class GradientDiagnosticsHook(Hook):
                          data_batch: Optional[dict] = None,
                          outputs: Optional[dict] = None) -> None:
         it = runner.iter + 1
-        if data_batch is None or not (it == 1 or it % self.interval == 0):
+        if data_batch is None or not (
+                (it == 1 and self.first_iter) or it % self.interval == 0):
             return
         model = runner.model
         module = getattr(model, 'module', model)

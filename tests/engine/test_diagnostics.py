@@ -132,3 +132,17 @@ def test_gradient_alignment_cosines_against_autograd_by_hand():
     assert rec['clip_factor'] < 1.0
     with pytest.raises(ValueError, match='no detection loss'):
         gradient_alignment(dict(loss_depth=losses()['loss_depth']), groups)
+
+
+@pytest.mark.parametrize('first_iter, measured', [(True, [1, 4]), (False, [4])])
+def test_hook_first_iteration_is_a_switch(tmp_path, first_iter, measured):
+    model = Toy().train()
+    optim = SimpleNamespace(clip_grad_kwargs=None,
+                            optim_context=lambda m: torch.enable_grad())
+    runner = SimpleNamespace(model=model, optim_wrapper=optim, iter=0,
+                             work_dir=str(tmp_path))
+    hook = GradientDiagnosticsHook(interval=4, first_iter=first_iter)
+    for it in range(5):
+        runner.iter = it
+        hook.after_train_iter(runner, 0, dict(x=torch.randn(8, 3)))
+    assert [r['iter'] for r in hook.history] == measured
