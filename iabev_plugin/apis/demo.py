@@ -41,6 +41,13 @@ PICTURE_SCORE_THR = 0.3    # predictions drawn above this score
 # benchmark, 1.37x on the whole earlier demo).  Set by that budget, not by
 # results on the demo world's val (README, "The demo").
 PRETRAIN_SEED = 23         # the pre-training world: the demo's, another seed
+# Where the warm start trains: 'demo', the demo world's own train split (its
+# val scenes stay unseen; no second world to render), or 'pretrain', a
+# pre-training world of another seed (the fidelity protocol in miniature,
+# `iabev ablate`'s design).  'demo' by default: at the demo's budget the
+# pre-training world's warm start transferred too slowly (README, "The demo").
+WARM_START_WORLDS = ('demo', 'pretrain')
+WARM_START_WORLD = 'demo'
 WARM_START_ITERS = 500
 FINE_TUNE_ITERS = 120
 
@@ -360,18 +367,21 @@ def run_demo(work_dir: str = 'work_dirs/demo',
              from_scratch: bool = False,
              pretrain_data_root: Optional[str] = None,
              pretrain_seed: int = PRETRAIN_SEED,
+             warm_start_world: str = WARM_START_WORLD,
              warm_start_iters: int = WARM_START_ITERS,
              iters: int = FINE_TUNE_ITERS,
              train_seed: int = 0) -> Dict[str, Any]:
     """Render (if needed), train, evaluate and draw; returns the summary.
 
-    **Default: the fidelity protocol in miniature** (``iabev ablate`` at one
-    seed and two arms).  A BEVDepth warm start (``baseline_config``,
-    ``warm_start_iters`` iterations) is trained on a *pre-training* world
-    (the demo world's parameters with seed ``pretrain_seed``, at
-    ``pretrain_data_root``, default ``<data_root>_pretrain``) and cached
-    there (``warm_start_config``; None, the default: ``baseline_config``);
-    then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
+    **Default: a warm start, then two arms at an equal budget.**  A BEVDepth
+    warm start (``warm_start_config``; None, the default:
+    ``baseline_config``; ``warm_start_iters`` iterations) is trained once
+    and cached under the world it trains on: with ``warm_start_world``
+    'demo' (default) the demo world's train split; with 'pretrain' a
+    *pre-training* world (the demo world's parameters with seed
+    ``pretrain_seed``, at ``pretrain_data_root``, default
+    ``<data_root>_pretrain``: the fidelity protocol in miniature, ``iabev
+    ablate`` at one seed and two arms); then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
     fine-tune ``iters`` iterations from it on the demo world with the same
     batch and schedule (:func:`iabev_plugin.apis.training.fine_tune_schedule`),
     are evaluated once on its val split and printed side by side; both are
@@ -394,7 +404,15 @@ def run_demo(work_dir: str = 'work_dirs/demo',
     world = dict(num_scenes=num_scenes, samples_per_scene=samples_per_scene,
                  image_size=image_size)
     worlds = [(data_root, seed, '--data-root')]
-    if not from_scratch:
+    if warm_start_world not in WARM_START_WORLDS:
+        raise ValueError(f'--warm-start-world {warm_start_world!r}: expected '
+                         f'one of {", ".join(WARM_START_WORLDS)}')
+    if not from_scratch and warm_start_world == 'demo':
+        if min(warm_start_iters, iters) < 1:
+            raise ValueError('--warm-start-iters and --iters must be >= 1, got '
+                             f'{warm_start_iters} and {iters}')
+        pretrain_data_root, pretrain_seed = data_root, seed
+    elif not from_scratch:
         if pretrain_seed == seed:
             raise ValueError(
                 f'--pretrain-seed {pretrain_seed}: the pre-training world must '
@@ -435,6 +453,7 @@ def run_demo(work_dir: str = 'work_dirs/demo',
                     cfg_options, seed=train_seed, iters=iters,
                     load_from=warm['checkpoint']))
         protocol = dict(
+            warm_start_world=warm_start_world,
             pretrain_world=dict(world, seed=pretrain_seed,
                                 data_root=pretrain_data_root),
             eval_world=dict(world, seed=seed, data_root=data_root),

@@ -13,6 +13,7 @@ def add_parser(sub) -> None:
     from iabev_plugin.apis.demo import (BASELINE_CONFIG, DEFAULT_CONFIG,
                                         DEFAULT_WORLD, FINE_TUNE_ITERS,
                                         PRETRAIN_SEED, WARM_START_CONFIG,
+                                        WARM_START_WORLD, WARM_START_WORLDS,
                                         WARM_START_ITERS)
     p = sub.add_parser(
         'demo', help='render the synthetic worlds; train a BEVDepth warm start '
@@ -36,6 +37,12 @@ def add_parser(sub) -> None:
     p.add_argument('--pretrain-seed', type=int_in(0), default=PRETRAIN_SEED,
                    help='seed of the pre-training world (its other parameters '
                    'are the demo world\'s)')
+    p.add_argument('--warm-start-world', choices=WARM_START_WORLDS,
+                   default=WARM_START_WORLD,
+                   help="where the warm start trains: 'demo', the demo "
+                   "world's train split (default), or 'pretrain', a "
+                   'pre-training world of --pretrain-seed (the fidelity '
+                   'protocol in miniature)')
     p.add_argument('--warm-start-config', default=WARM_START_CONFIG,
                    help='the BEVDepth config of the warm start (default: '
                    '--baseline-config; the cache is keyed by its digest)')
@@ -75,6 +82,7 @@ def run(args: argparse.Namespace) -> int:
              progress=not args.no_progress, from_scratch=args.from_scratch,
              pretrain_data_root=args.pretrain_data_root,
              pretrain_seed=args.pretrain_seed,
+             warm_start_world=args.warm_start_world,
              warm_start_iters=args.warm_start_iters, iters=args.iters,
              train_seed=args.train_seed)
     return 0

@@ -66,7 +66,7 @@ def _run(tmp_path, **kw):
     args = dict(work_dir=str(tmp_path / 'work'),
                 data_root=str(tmp_path / 'world'), config=TINY_IABEV,
                 baseline_config=TINY_BEVDEPTH, warm_start_config=None,
-                warm_start_iters=7, iters=3,
+                warm_start_iters=7, iters=3, warm_start_world='pretrain',
                 progress=False, **TINY_WORLD)
     args.update(kw)
     return demo.run_demo(**args)
@@ -178,3 +178,25 @@ def test_a_warm_start_config_of_its_own(tmp_path, recorder):
     assert (bevdepth['config'], iabev['config']) == (TINY_BEVDEPTH,
                                                      TINY_IABEV)
     assert bevdepth['load_from'] == iabev['load_from']
+
+
+def test_warm_start_on_the_demo_worlds_train_split(tmp_path, recorder):
+    """--warm-start-world demo (the default): one world is rendered, the
+    warm start trains on its train split and is cached under it; both arms
+    fine-tune from that checkpoint on the same world."""
+    calls, rendered = recorder
+    summary = _run(tmp_path, warm_start_world='demo')
+    assert rendered == [(str(tmp_path / 'world'), 0)]
+    warm, bevdepth, iabev = calls
+    assert warm['data_root'] == str(tmp_path / 'world') and not warm['test']
+    for arm in (bevdepth, iabev):
+        assert arm['load_from'] == str(
+            tmp_path / 'world' / 'warm_start_bevdepth_7' / 'iter_7.pth')
+        assert arm['data_root'] == str(tmp_path / 'world')
+    assert summary['protocol']['warm_start_world'] == 'demo'
+    assert summary['protocol']['pretrain_world']['seed'] == 0
+    _run(tmp_path, warm_start_world='demo')     # cached: only the two arms
+    assert [c['iters'] for c in calls] == [7, 3, 3, 3, 3]
+    assert demo.WARM_START_WORLD == 'demo'
+    with pytest.raises(ValueError, match='--warm-start-world'):
+        _run(tmp_path, warm_start_world='elsewhere')
