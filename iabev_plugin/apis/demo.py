@@ -35,20 +35,23 @@ NUM_PICTURES = 2           # val samples drawn into the work dir
 PICTURE_SCORE_THR = 0.3    # predictions drawn above this score
 # The protocol in miniature (run_demo): sized so that a first run (both worlds
 # rendered, the warm start trained) fits 20 minutes and a second run (worlds
-# and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32 even if its
-# step is 1.4x slower than the 0.80 / 0.89 s measured for BEVDepth / IA-BEV
-# on an AVX2-restricted machine (the issue's AMD EPYC: 1.23x on the step
-# benchmark, 1.37x on the whole earlier demo).  Set by that budget, not by
-# results on the demo world's val (README, "The demo").
+# and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32, at the
+# times measured on the issue's AMD EPYC (BEVDepth ~1.0 s/it, IA-BEV ~1.25
+# s/it at 2 threads in the demo's loop; install ~60 s, worlds ~97 s).  Set
+# by that budget, not by results on the demo world's val; more warm start
+# detects better (800 + 150: BEVDepth mAP 0.057) but does not fit (README,
+# "The demo"; benchmarks/results/demo_warm_start_length_2026-12-22.json).
 PRETRAIN_SEED = 23         # the pre-training world: the demo's, another seed
-# Where the warm start trains: 'demo', the demo world's own train split (its
-# val scenes stay unseen; no second world to render), or 'pretrain', a
-# pre-training world of another seed (the fidelity protocol in miniature,
-# `iabev ablate`'s design).  'demo' by default: at the demo's budget the
-# pre-training world's warm start transferred too slowly (README, "The demo").
-WARM_START_WORLDS = ('demo', 'pretrain')
-WARM_START_WORLD = 'demo'
-WARM_START_ITERS = 500
+# Where the warm start trains: 'pretrain' (default), a pre-training world of
+# another seed (the fidelity protocol in miniature, `iabev ablate`'s design),
+# or 'demo', the demo world's own train split (its val scenes stay unseen;
+# one world less to render, ~45 s).  Measured (1 seed): 'demo' with 650 warm
+# + 150 gave BEVDepth mAP 0.028, 'pretrain' with 800 + 150 gave 0.057: no
+# evidence that the demo world's own split learns faster, so the protocol's
+# design stays the default (README, "The demo").
+WARM_START_WORLDS = ('pretrain', 'demo')
+WARM_START_WORLD = 'pretrain'
+WARM_START_ITERS = 600
 FINE_TUNE_ITERS = 120
 
 # Keys printed in the summary table, in this order.

@@ -39,10 +39,10 @@ def add_parser(sub) -> None:
                    'are the demo world\'s)')
     p.add_argument('--warm-start-world', choices=WARM_START_WORLDS,
                    default=WARM_START_WORLD,
-                   help="where the warm start trains: 'demo', the demo "
-                   "world's train split (default), or 'pretrain', a "
-                   'pre-training world of --pretrain-seed (the fidelity '
-                   'protocol in miniature)')
+                   help="where the warm start trains: 'pretrain', a "
+                   'pre-training world of --pretrain-seed (default; the '
+                   "fidelity protocol in miniature), or 'demo', the demo "
+                   "world's own train split")
     p.add_argument('--warm-start-config', default=WARM_START_CONFIG,
                    help='the BEVDepth config of the warm start (default: '
                    '--baseline-config; the cache is keyed by its digest)')

@@ -181,7 +181,7 @@ def test_a_warm_start_config_of_its_own(tmp_path, recorder):
 
 
 def test_warm_start_on_the_demo_worlds_train_split(tmp_path, recorder):
-    """--warm-start-world demo (the default): one world is rendered, the
+    """--warm-start-world demo: one world is rendered, the
     warm start trains on its train split and is cached under it; both arms
     fine-tune from that checkpoint on the same world."""
     calls, rendered = recorder
@@ -197,6 +197,6 @@ def test_warm_start_on_the_demo_worlds_train_split(tmp_path, recorder):
     assert summary['protocol']['pretrain_world']['seed'] == 0
     _run(tmp_path, warm_start_world='demo')     # cached: only the two arms
     assert [c['iters'] for c in calls] == [7, 3, 3, 3, 3]
-    assert demo.WARM_START_WORLD == 'demo'
+    assert demo.WARM_START_WORLD == 'pretrain'     # the protocol's design
     with pytest.raises(ValueError, match='--warm-start-world'):
         _run(tmp_path, warm_start_world='elsewhere')
