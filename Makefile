@@ -76,7 +76,7 @@ demo: install
 # and schedule)
 demo-bevdepth: install
 	$(PY) -m iabev_plugin demo --from-scratch --work-dir work_dirs/demo_bevdepth \
-		--config configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py
+		--config configs/bevdepth/bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py
 
 clean:
 	rm -rf $(VENV) work_dirs

@@ -61,6 +61,7 @@ import copy
 import json
 import os.path as osp
 import pickle
+import re
 import statistics
 from pathlib import Path
 from typing import (Any, Dict, List, Mapping, Optional, Sequence, Tuple,
@@ -71,29 +72,39 @@ from iabev_plugin.utils import atomic_paths, atomic_write
 # An arm: a config path, or dict(config=PATH, cfg_options={KEY: VALUE}).
 ArmSpec = Union[str, Dict[str, Any]]
 
-BASELINE_CONFIG = 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py'
-IABEV_CONFIG = 'configs/iabev/iabev_r18_2key_synthetic_cpu.py'
+BASELINE_CONFIG = ('configs/bevdepth/'
+                   'bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py')
+IABEV_CONFIG = ('configs/iabev/'
+                'iabev-2key_r18_secondfpn_1xb2-1000it_synthetic-cpu.py')
 _CPU_ABLATIONS = 'configs/iabev/ablations/synthetic_cpu/'
+
+
+def _cpu_ablation(name: str) -> str:
+    """The CPU ablation config of arm ``name`` (``'spm1_shared'`` ->
+    ``.../iabev-2key-spm1-shared_r18_secondfpn_1xb2-1000it_synthetic-cpu.py``;
+    the old ``iabev_r18_synthetic_cpu_<name>.py`` files are aliases)."""
+    return (_CPU_ABLATIONS + f"iabev-2key-{name.replace('_', '-')}"
+            '_r18_secondfpn_1xb2-1000it_synthetic-cpu.py')
+
+
 # Table 3 (the default group)
 ARMS: Dict[str, ArmSpec] = {
     'baseline': BASELINE_CONFIG,
-    'spm_only': _CPU_ABLATIONS + 'iabev_r18_synthetic_cpu_spm_only.py',
-    'sbl_only': _CPU_ABLATIONS + 'iabev_r18_synthetic_cpu_sbl_only.py',
+    'spm_only': _cpu_ablation('spm_only'),
+    'sbl_only': _cpu_ablation('sbl_only'),
     'iabev': IABEV_CONFIG,
 }
 # Table 4: #1 the shared decoder only (= BEVDepth's DepthNet, no stereo, no
 # instance loss: the baseline), #2 parallel decoders (PD), #3 category
 # decoders (CD), #4 CD + L_abs, #5 CD + L_abs + L_rel (= SPM only)
 TABLE4_ARMS: Dict[str, ArmSpec] = {
-    name: _CPU_ABLATIONS + f'iabev_r18_synthetic_cpu_{name}.py'
+    name: _cpu_ablation(name)
     for name in ('spm1_shared', 'spm2_parallel', 'spm3_category',
                  'spm4_category_abs', 'spm5_category_abs_rel')}
 # Table 5: SBL only with 0-3 rounds (0: the stereo module matches nothing and
 # adds zero logits, i.e. the baseline without stereo matching; 2 = SBL only)
 TABLE5_ARMS: Dict[str, ArmSpec] = {
-    f'sbl_rounds{r}':
-        _CPU_ABLATIONS + f'iabev_r18_synthetic_cpu_sbl_rounds{r}.py'
-    for r in range(4)}
+    f'sbl_rounds{r}': _cpu_ablation(f'sbl_rounds{r}') for r in range(4)}
 
 
 def variant(config: str, **cfg_options: Any) -> Dict[str, Any]:
@@ -213,6 +224,47 @@ def arm_config(spec: ArmSpec) -> Tuple[str, Dict[str, Any]]:
         return spec['config'], dict(spec.get('cfg_options') or {})
     raise ValueError('ablate: an arm is a config path or dict(config=PATH, '
                      f'cfg_options={{KEY: VALUE}}), got {spec!r}')
+
+
+# An old config name kept for one release (README, "Config names"): a file
+# whose only statement inherits the renamed config next to it.
+_ALIAS_MARK = '# ALIAS (old name'
+_ALIAS_BASE = re.compile(r"^_base_ = \['\./(?P<target>[^']+)'\]$", re.M)
+
+
+def canonical_config(path: Any) -> Any:
+    """The config an old-name alias stands for (the same path form: an alias
+    ``configs/iabev/iabev_r18_2key_synthetic_cpu.py`` ->
+    ``configs/iabev/iabev-2key_r18_secondfpn_1xb2-1000it_synthetic-cpu.py``);
+    anything else, or a file that cannot be read, unchanged.  State and
+    cache records written under the old names still match their runs."""
+    if not isinstance(path, str):
+        return path
+    from iabev_plugin.utils.packaged_configs import resolve_config_path
+    try:
+        with open(resolve_config_path(path)) as f:
+            text = f.read()
+    except (OSError, ValueError):
+        return path
+    match = _ALIAS_BASE.search(text) if _ALIAS_MARK in text else None
+    return osp.join(osp.dirname(path), match['target']) if match else path
+
+
+def _canonical_arm(spec: Any) -> Any:
+    if isinstance(spec, Mapping) and 'config' in spec:
+        return dict(spec, config=canonical_config(spec['config']))
+    return canonical_config(spec)
+
+
+def _canonical_protocol(protocol: Mapping[str, Any]) -> Dict[str, Any]:
+    """``protocol`` with every config path an alias stands for replaced by
+    its target (what two protocols are compared by)."""
+    out = dict(protocol)
+    if isinstance(out.get('arms'), Mapping):
+        out['arms'] = {k: _canonical_arm(v) for k, v in out['arms'].items()}
+    if 'warm_start_config' in out:
+        out['warm_start_config'] = canonical_config(out['warm_start_config'])
+    return out
 
 
 def _label_of(arms: Dict[str, ArmSpec]) -> str:
@@ -573,7 +625,9 @@ def _check_protocol(state_path: str, old: Optional[Mapping[str, Any]],
         raise ValueError(f'{state_path}: holds runs of the {old["mode"]!r} '
                          f'protocol; a {protocol["mode"]!r} run needs its own '
                          '--work-dir')
-    new = json.loads(json.dumps(protocol))
+    # a run recorded under an old config name (an alias) is the same run
+    old = _canonical_protocol(old)
+    new = _canonical_protocol(json.loads(json.dumps(protocol)))
     if 'split' not in new:
         old.pop('split', None)
     if old != new:
@@ -591,12 +645,15 @@ def _warm_start(warm_dir: str, config: str, pretrain_iters: Optional[int],
     trained now.  The record is (re)written so later runs find it."""
     record_path = osp.join(warm_dir, WARM_START_RECORD)
     wanted = dict(config=config, pretrain_iters=pretrain_iters)
+    # a record of an old config name (an alias of ``config``) matches too
     warm = state.get('warm_start')
     if not (warm and _checkpoint_exists(warm['checkpoint'])):
         cached = _load_state(record_path)
         result = cached.get('result') if isinstance(cached, dict) else None
         if isinstance(result, dict) and 'checkpoint' in result and \
-                all(cached.get(k) == v for k, v in wanted.items()) and \
+                canonical_config(cached.get('config')) == \
+                canonical_config(config) and \
+                cached.get('pretrain_iters') == pretrain_iters and \
                 _checkpoint_exists(result['checkpoint']):
             warm = result
             print(f'[ablate] warm start: {warm["checkpoint"]} (cached)',

@@ -24,8 +24,10 @@ import numpy as np
 
 from iabev_plugin.utils import atomic_write
 
-DEFAULT_CONFIG = 'configs/iabev/iabev_r18_2key_synthetic_cpu.py'
-BASELINE_CONFIG = 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py'
+DEFAULT_CONFIG = ('configs/iabev/'
+                  'iabev-2key_r18_secondfpn_1xb2-1000it_synthetic-cpu.py')
+BASELINE_CONFIG = ('configs/bevdepth/'
+                   'bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py')
 # the warm start's config; None: the baseline config (a higher learning rate
 # for it, 4e-3, learned slower on the pre-training world: README, "The demo")
 WARM_START_CONFIG: Optional[str] = None
@@ -278,15 +280,18 @@ def warm_start(pretrain_root: str, config: str, iters: int, seed: int,
     cached under that world's folder (``warm_start_bevdepth_<iters>/``).
 
     The cache is reused only when its record (``demo_warm_start.json``) names the
-    same config digest (:func:`config_digest`), iterations, seed and
+    same config digest (:func:`config_digest`; not the file name, so a
+    config under its old name, an alias, reuses it), iterations, seed and
     training precision on this CPU, and the checkpoint is there; otherwise it is trained again (a stale cache never
     passes for a fresh one)."""
     from iabev_plugin.utils.validation import read_json
 
     warm_dir = Path(pretrain_root) / f'warm_start_bevdepth_{int(iters)}'
     record_path = warm_dir / 'demo_warm_start.json'
-    key = dict(config=osp.basename(config),
-               config_digest=config_digest(config, cfg_options),
+    # matched by content, not by file name: a renamed config (the old names
+    # are aliases of the new ones) flattens to the same digest and reuses
+    # the cache; any change of what is trained does not
+    key = dict(config_digest=config_digest(config, cfg_options),
                iters=int(iters), seed=int(seed),
                precision=_cpu_precision(config, cfg_options))
     if record_path.is_file():
@@ -309,7 +314,8 @@ def warm_start(pretrain_root: str, config: str, iters: int, seed: int,
         _, result = train_then_test(config, str(warm_dir), pretrain_root,
                                     seed=seed, iters=iters,
                                     cfg_options=cfg_options, test=False)
-    record = dict(key, checkpoint=result['checkpoint'],
+    record = dict(key, config=osp.basename(config),
+                  checkpoint=result['checkpoint'],
                   seconds=dict(train=result['train_seconds']),
                   cpu_threads=result['cpu_threads'])
     with atomic_write(str(record_path)) as f:

@@ -152,6 +152,52 @@ def test_the_warm_start_is_cached_for_other_work_dirs(tmp_path, recorder):
     assert [c['load_from'] is None for c in calls] == [False, False]
 
 
+# the old config names (aliases kept for one release) of the defaults
+OLD_NAMES = {
+    ablate.BASELINE_CONFIG: 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py',
+    ablate.IABEV_CONFIG: 'configs/iabev/iabev_r18_2key_synthetic_cpu.py',
+    ablate.ARMS['spm_only']: 'configs/iabev/ablations/synthetic_cpu/'
+                             'iabev_r18_synthetic_cpu_spm_only.py',
+    ablate.ARMS['sbl_only']: 'configs/iabev/ablations/synthetic_cpu/'
+                             'iabev_r18_synthetic_cpu_sbl_only.py'}
+
+
+def test_the_old_names_are_aliases_of_the_defaults():
+    for new, old in OLD_NAMES.items():
+        assert ablate.canonical_config(old) == new
+        assert ablate.canonical_config(new) == new
+    assert ablate.canonical_config('no/such/config.py') == 'no/such/config.py'
+
+
+def test_a_state_and_warm_start_of_the_old_names_resume(tmp_path, recorder):
+    """Runs and the warm start recorded under the old config names (before
+    the rename) are the same runs: nothing is trained again; a state of
+    truly another arm is still refused."""
+    calls, _ = recorder
+    _run(tmp_path)
+    path = tmp_path / 'w' / 'ablation_state.json'
+    state = json.loads(path.read_text())
+    state['protocol']['arms'] = {k: OLD_NAMES[v] for k, v in
+                                 state['protocol']['arms'].items()}
+    state['protocol']['warm_start_config'] = OLD_NAMES[ablate.BASELINE_CONFIG]
+    path.write_text(json.dumps(state))
+    records = list((tmp_path / 'd').rglob(ablate.WARM_START_RECORD))
+    assert len(records) == 1
+    record = json.loads(records[0].read_text())
+    assert record['config'] == ablate.BASELINE_CONFIG
+    record['config'] = OLD_NAMES[ablate.BASELINE_CONFIG]
+    records[0].write_text(json.dumps(record))
+    calls.clear()
+    _run(tmp_path)
+    assert calls == []                     # nothing trained again
+    _run(tmp_path, work='w2', out='other.json', arms=['iabev'])
+    assert [c['load_from'] is None for c in calls] == [False, False]
+    state['protocol']['arms']['spm_only'] = OLD_NAMES[ablate.ARMS['sbl_only']]
+    path.write_text(json.dumps(state))
+    with pytest.raises(ValueError, match='another protocol.*arms'):
+        _run(tmp_path)
+
+
 def test_the_warm_start_world_must_differ(tmp_path, recorder):
     with pytest.raises(ValueError, match='must differ'):
         ablate.run_ablation(out=str(tmp_path / 'x.json'),

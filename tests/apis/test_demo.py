@@ -11,6 +11,7 @@ from iabev_plugin.apis import demo
 REPO = Path(__file__).resolve().parents[2]
 TINY_BEVDEPTH = str(REPO / 'configs' / 'tests' / 'bevdepth_tiny_synthetic.py')
 TINY_IABEV = str(REPO / 'configs' / 'tests' / 'iabev_tiny_synthetic.py')
+REAL_DIGEST = demo.config_digest        # the recorder replaces it
 TINY_WORLD = dict(num_scenes=2, samples_per_scene=4, image_size=(96, 176))
 
 
@@ -115,6 +116,28 @@ def test_warm_start_is_cached_and_retrained_only_when_stale(tmp_path,
     monkeypatch.setattr(demo, '_cpu_precision', lambda c, o=None: 'bfloat16')
     _run(tmp_path, train_seed=1)
     assert [c['iters'] for c in calls][11:] == [7, 3, 3]
+
+
+def test_the_warm_start_cache_is_keyed_by_content_not_file_name(
+        tmp_path, recorder, monkeypatch):
+    """The old config name (an alias kept for one release) flattens to the
+    same config as the new one: a warm start trained under either is reused
+    under the other; a change of what is trained is trained again."""
+    calls, _ = recorder
+    monkeypatch.setattr(demo, 'config_digest', REAL_DIGEST)
+    old = str(REPO / 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py')
+    assert '# ALIAS (old name' in Path(old).read_text()
+    new = str(REPO / demo.BASELINE_CONFIG)
+    assert REAL_DIGEST(old) == REAL_DIGEST(new)
+    pre = str(tmp_path / 'pre')
+    first = demo.warm_start(pre, old, 7, 0)
+    assert first.get('trained_now') and len(calls) == 1
+    again = demo.warm_start(pre, new, 7, 0)
+    assert 'trained_now' not in again and len(calls) == 1
+    assert again['checkpoint'] == first['checkpoint']
+    changed = demo.warm_start(pre, new, 7, 0, cfg_options={
+        'optim_wrapper.optimizer.lr': 1e-3})
+    assert changed.get('trained_now') and len(calls) == 2
 
 
 def test_refuses_a_pretraining_world_equal_to_the_demo_world(tmp_path,
