@@ -21,7 +21,12 @@
 # config builds up to the first compiled op, which then raises naming itself.
 _base_ = ['{{$MMDET3D_ROOT:}}/projects/BEVFusion/configs/'
           'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py']
-custom_imports = dict(imports=['projects.BEVFusion.bevfusion', 'iabev_plugin'],
+# bevfusion_ops first: with BEVFusion's extension modules unbuilt it stands
+# in for them (each compiled op raises by name when called); built, it is
+# never used
+custom_imports = dict(imports=['iabev_plugin.compat.bevfusion_ops',
+                               'projects.BEVFusion.bevfusion', 'iabev_plugin',
+                               'iabev_plugin.compat.bevfusion_camera'],
                       allow_failed_imports=False)
 
 dbound = [1.0, 60.0, 0.5]     # BEVFusion's: 118 depths 1.0, 1.5, ..., 59.5
@@ -49,3 +54,45 @@ model = dict(
         depth_loss=dict(type='DepthBCELoss', loss_weight=3.0),
         instance_depth_loss=dict(type='InstanceDepthLoss',
                                  loss_abs_weight=0.5, loss_rel_weight=2.0)))
+
+# The 2D instances the instance parser needs: GT boxes projected into the
+# augmented images (iabev_plugin.compat.bevfusion_camera), right after
+# BEVFusion's ImageAug3D; BEVFusion hands the metainfo to the view
+# transform, so they travel as meta key 'instances_2d'.  'token' is the
+# sample token our metric scores by.
+instances_2d = dict(type='iabev.BEVFusionProjectedInstances2D')
+extra_meta_keys = ['instances_2d', 'token']
+
+
+def _with_instances(pipeline, annotations=False):
+    """BEVFusion's pipeline with the instances after ImageAug3D (and the GT
+    boxes loaded first where it loads none: its test pipeline)."""
+    out = []
+    for step in pipeline:
+        if step['type'] == 'ImageAug3D':
+            if annotations:
+                out.append(dict(type='LoadAnnotations3D', with_bbox_3d=True,
+                                with_label_3d=True, with_attr_label=False))
+            out += [step, instances_2d]
+        elif step['type'] == 'Pack3DDetInputs':
+            out.append(dict(step, meta_keys=list(step['meta_keys']) +
+                            extra_meta_keys))
+        else:
+            out.append(step)
+    return out
+
+
+train_pipeline = _with_instances(_base_.train_pipeline)
+test_pipeline = _with_instances(_base_.test_pipeline, annotations=True)
+train_dataloader = dict(dataset=dict(dataset=dict(pipeline=train_pipeline)))
+val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
+test_dataloader = val_dataloader
+# our nuScenes metric: mmdet3d's NuScenesMetric imports mmdet3d.evaluation,
+# which needs lyft_dataset_sdk -> opencv-python (clashes with the
+# opencv-python-headless pin); ours scores the same nuScenes detection
+# metrics from the same info file
+val_evaluator = dict(_delete_=True, type='iabev.NuScenesDetectionMetric',
+                     _scope_='iabev',
+                     ann_file=_base_.data_root + 'nuscenes_infos_val.pkl',
+                     classes=_base_.class_names)
+test_evaluator = val_evaluator
