@@ -20,7 +20,8 @@ MMDET3D_WHEELS := mmcv-lite==2.1.0 mmdet==3.3.0 mmdet3d==1.4.0 \
 	terminaltables==3.1.10
 SETUPTOOLS_VERSION ?= 75.8.0
 
-.PHONY: install install-mmdet3d test test-mmdet3d demo demo-bevdepth clean
+.PHONY: install install-mmdet3d mmdet3d-checkout test test-mmdet3d test-bevfusion demo \
+	demo-bevdepth clean
 
 $(VENV)/.installed: setup.cfg pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -47,6 +48,25 @@ $(VENV)/.mmdet3d: $(VENV)/.installed Makefile
 	touch $@
 
 install-mmdet3d: $(VENV)/.mmdet3d
+
+# BEVFusion's project files (projects/BEVFusion) are in no mmdet3d wheel or
+# sdist: the examples/mmdet3d/bevfusion*.py configs and their tests need an
+# mmdetection3d v1.4.0 checkout.  Clones one from GitHub into MMDET3D_ROOT
+# (default third_party/mmdetection3d, ignored by git); needs network access to
+# GitHub (CI machines have none: there tests/interop/test_bevfusion_checkout.py
+# skips).  Nothing of it is copied into this repository.
+MMDET3D_ROOT ?= third_party/mmdetection3d
+MMDET3D_TAG  ?= v1.4.0
+mmdet3d-checkout: $(MMDET3D_ROOT)/projects/BEVFusion
+
+$(MMDET3D_ROOT)/projects/BEVFusion:
+	git clone --depth 1 --branch $(MMDET3D_TAG) \
+		https://github.com/open-mmlab/mmdetection3d.git $(MMDET3D_ROOT)
+
+# the BEVFusion examples against the checkout (minutes: Swin-T on six cameras)
+test-bevfusion: install-mmdet3d mmdet3d-checkout
+	MMDET3D_ROOT=$(abspath $(MMDET3D_ROOT)) $(PY) -m pytest \
+		tests/interop/test_bevfusion_checkout.py
 
 # `make test` = the whole suite on the CPU's own kernels and torch's thread
 # count, then the numerics-sensitive tests (tests/conftest.py marks every test

@@ -400,7 +400,21 @@ def test_readme_bevfusion_config_swaps_in_the_adapter(tmp_path, mmdet3d_scope,
         (HERE / 'configs' / 'bevfusion_base_stand_in.py').read_text())
     monkeypatch.setenv('MMDET3D_ROOT', str(tmp_path))
     cfg = Config.fromfile(str(BEVFUSION_CONFIG), import_custom_modules=False)
+    assert cfg.custom_imports.imports[0] == 'iabev_plugin.compat.bevfusion_ops'
     assert 'iabev_plugin' in cfg.custom_imports.imports
+    # the 2D instances SPM parses, right after BEVFusion's ImageAug3D, and
+    # passed on as metainfo; the GT boxes loaded first in the test pipeline
+    train = [t.type for t in cfg.train_dataloader.dataset.dataset.pipeline]
+    test = [t.type for t in cfg.val_dataloader.dataset.pipeline]
+    assert train == ['LoadAnnotations3D', 'ImageAug3D',
+                     'iabev.BEVFusionProjectedInstances2D', 'Pack3DDetInputs']
+    assert test == ['LoadAnnotations3D', 'ImageAug3D',
+                    'iabev.BEVFusionProjectedInstances2D', 'Pack3DDetInputs']
+    for pipeline in (cfg.train_dataloader.dataset.dataset.pipeline,
+                     cfg.val_dataloader.dataset.pipeline):
+        assert pipeline[-1].meta_keys[-2:] == ['instances_2d', 'token']
+    assert cfg.val_evaluator.type == 'iabev.NuScenesDetectionMetric'
+    assert cfg.val_evaluator._scope_ == 'iabev'
     vt = cfg.model.view_transform
     assert vt.type == 'iabev.BEVFusionViewTransform'
     assert 'downsample' in vt and vt.image_size == [256, 704]
