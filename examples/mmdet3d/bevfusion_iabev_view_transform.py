@@ -64,15 +64,12 @@ instances_2d = dict(type='iabev.BEVFusionProjectedInstances2D')
 extra_meta_keys = ['instances_2d', 'token']
 
 
-def _with_instances(pipeline, annotations=False):
-    """BEVFusion's pipeline with the instances after ImageAug3D (and the GT
-    boxes loaded first where it loads none: its test pipeline)."""
+def _with_instances(pipeline):
+    """BEVFusion's pipeline with the instances after ImageAug3D (in test
+    mode from the dataset's eval_ann_info) and the extra meta keys."""
     out = []
     for step in pipeline:
         if step['type'] == 'ImageAug3D':
-            if annotations:
-                out.append(dict(type='LoadAnnotations3D', with_bbox_3d=True,
-                                with_label_3d=True, with_attr_label=False))
             out += [step, instances_2d]
         elif step['type'] == 'Pack3DDetInputs':
             out.append(dict(step, meta_keys=list(step['meta_keys']) +
@@ -83,7 +80,7 @@ def _with_instances(pipeline, annotations=False):
 
 
 train_pipeline = _with_instances(_base_.train_pipeline)
-test_pipeline = _with_instances(_base_.test_pipeline, annotations=True)
+test_pipeline = _with_instances(_base_.test_pipeline)
 train_dataloader = dict(dataset=dict(dataset=dict(pipeline=train_pipeline)))
 val_dataloader = dict(dataset=dict(pipeline=test_pipeline))
 test_dataloader = val_dataloader

@@ -16,7 +16,8 @@ path (``projects/`` is in no mmdet3d wheel); imported from a config's
   object pixels), from BEVFusion's pipeline keys: each GT box's 8 corners
   projected with ``img_aug_matrix @ lidar2img`` into each augmented image,
   the box of the corners in front of the camera, clipped; its mask is that
-  rectangle.  Put it after BEVFusion's ``ImageAug3D`` and before
+  rectangle (at test time from the dataset's ``eval_ann_info``: oracle
+  instances, as our own configs' GT projection).  Put it after BEVFusion's ``ImageAug3D`` and before
   ``BEVFusionGlobalRotScaleTrans`` (the boxes are still in the frame
   ``lidar2img`` maps), and ``'instances_2d'`` into ``Pack3DDetInputs``'s
   ``meta_keys``: BEVFusion hands the metainfo to the view transform.
@@ -143,19 +144,26 @@ class BEVFusionProjectedInstances2D(BaseTransform):
         self.min_pixels = int(min_pixels)
 
     def transform(self, results: Dict[str, Any]) -> Dict[str, Any]:
-        for key in ('img', 'lidar2img', 'gt_bboxes_3d', 'gt_labels_3d'):
-            if key not in results:
+        # training: LoadAnnotations3D's keys; test mode: mmdet3d's dataset
+        # keeps the GT in 'eval_ann_info' (LoadAnnotations3D needs the
+        # 'ann_info' a test-mode dataset does not give)
+        ann = results if 'gt_bboxes_3d' in results else \
+            results.get('eval_ann_info') or {}
+        for key, where in (('img', results), ('lidar2img', results),
+                           ('gt_bboxes_3d', ann), ('gt_labels_3d', ann)):
+            if key not in where:
                 raise KeyError(f'BEVFusionProjectedInstances2D: results lack '
                                f'{key!r} (after BEVFusion\'s ImageAug3D and '
-                               'LoadAnnotations3D)')
+                               "LoadAnnotations3D, or in 'eval_ann_info' in "
+                               'test mode)')
         imgs = results['img']
         height, width = np.asarray(imgs[0]).shape[:2]
         lidar2img = np.asarray(results['lidar2img'], np.float64)
         aug = np.asarray(results.get('img_aug_matrix',
                                      [np.eye(4)] * len(imgs)), np.float64)
-        boxes3d = results['gt_bboxes_3d']
+        boxes3d = ann['gt_bboxes_3d']
         corners = boxes3d.corners.numpy().astype(np.float64)   # (G, 8, 3)
-        labels3d = np.asarray(results['gt_labels_3d'], np.int64)
+        labels3d = np.asarray(ann['gt_labels_3d'], np.int64)
         homo = np.concatenate([corners, np.ones_like(corners[..., :1])], -1)
         out_boxes, out_labels, out_cams = [], [], []
         for cam in range(len(imgs)):

@@ -403,13 +403,13 @@ def test_readme_bevfusion_config_swaps_in_the_adapter(tmp_path, mmdet3d_scope,
     assert cfg.custom_imports.imports[0] == 'iabev_plugin.compat.bevfusion_ops'
     assert 'iabev_plugin' in cfg.custom_imports.imports
     # the 2D instances SPM parses, right after BEVFusion's ImageAug3D, and
-    # passed on as metainfo; the GT boxes loaded first in the test pipeline
+    # passed on as metainfo
     train = [t.type for t in cfg.train_dataloader.dataset.dataset.pipeline]
     test = [t.type for t in cfg.val_dataloader.dataset.pipeline]
     assert train == ['LoadAnnotations3D', 'ImageAug3D',
                      'iabev.BEVFusionProjectedInstances2D', 'Pack3DDetInputs']
-    assert test == ['LoadAnnotations3D', 'ImageAug3D',
-                    'iabev.BEVFusionProjectedInstances2D', 'Pack3DDetInputs']
+    assert test == ['ImageAug3D', 'iabev.BEVFusionProjectedInstances2D',
+                    'Pack3DDetInputs']
     for pipeline in (cfg.train_dataloader.dataset.dataset.pipeline,
                      cfg.val_dataloader.dataset.pipeline):
         assert pipeline[-1].meta_keys[-2:] == ['instances_2d', 'token']
