@@ -15,10 +15,15 @@
 #       python /path/to/mmdetection3d/tools/train.py \
 #       /path/to/iabev-plugin/examples/mmdet3d/bevfusion_iabev_view_transform.py
 # BEVFusion's LiDAR branch (voxelisation, sparse convolutions) and its bev_pool
-# need compiled ops: a full mmcv and BEVFusion's own CUDA extension
+# need compiled ops: a full mmcv and BEVFusion's own extension modules
 # (`python projects/BEVFusion/setup.py develop` in the checkout).  With
-# mmcv-lite (`python -m iabev_plugin.compat.mmcv_lite tools/train.py ...`) the
-# config builds up to the first compiled op, which then raises naming itself.
+# mmcv-lite (`python -m iabev_plugin.compat.mmcv_lite tools/train.py ...`) and
+# the extensions unbuilt (iabev_plugin.compat.bevfusion_ops stands in for
+# them), this config builds and runs the camera branch with our view
+# transform up to BEVFusion's voxelisation, which raises naming itself
+# (tests/interop/test_bevfusion_checkout.py).  Pure PyTorch end to end:
+# ./bevfusion-cam_iabev_view_transform.py, the camera-only variant.
+# `make mmdet3d-checkout` clones the checkout (GitHub) into third_party/.
 _base_ = ['{{$MMDET3D_ROOT:}}/projects/BEVFusion/configs/'
           'bevfusion_lidar-cam_voxel0075_second_secfpn_8xb4-cyclic-20e_nus-3d.py']
 # bevfusion_ops first: with BEVFusion's extension modules unbuilt it stands
