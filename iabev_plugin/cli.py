@@ -93,6 +93,15 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):   # type: ignore[override]
         raise UsageError(self.prog, message)
 
+    def _get_value(self, action, arg_string):
+        # every value of every flag / positional passes here, whatever its
+        # ``type``: the one place that refuses a blank path (or name)
+        # (a subcommand's strings are checked by its own parser)
+        from iabev_plugin.utils.cli_args import check_not_blank
+        if action.nargs not in (argparse.PARSER, argparse.REMAINDER):
+            check_not_blank(action, arg_string)
+        return super()._get_value(action, arg_string)
+
 
 def traceback_requested(environ=None) -> bool:
     """``IABEV_TRACEBACK`` read as a boolean (1/0, true/false, yes/no, on/off).

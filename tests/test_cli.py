@@ -193,3 +193,72 @@ def test_an_interrupt_that_a_library_turned_into_another_error(monkeypatch,
     assert capsys.readouterr().err.strip().splitlines() == [
         'iabev convert-instances: interrupted by SIGTERM; partial output '
         'removed']
+
+
+def _value_arguments():
+    """``(argv prefix, action)`` of every flag / positional that takes a
+    value, in every (nested) subcommand of the real parser: a flag added
+    later is in this list without anyone writing it down."""
+    import argparse
+
+    from iabev_plugin.cli import build_parser
+
+    found = []
+
+    def walk(parser, prefix):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, prefix + [name])
+            elif action.nargs != 0 and not isinstance(
+                    action, argparse._HelpAction):
+                found.append((prefix, action))
+    walk(build_parser(), [])
+    return found
+
+
+_VALUE_ARGUMENTS = _value_arguments()
+
+
+def test_the_value_argument_list_holds_every_path_flag():
+    """A guard on the generator below: it sees the subcommands' path flags
+    (nested ``create-data nuscenes`` included)."""
+    names = {(' '.join(p), a.option_strings[0] if a.option_strings else a.dest)
+             for p, a in _VALUE_ARGUMENTS}
+    for expected in (('make-synthetic', '--out'), ('create-data nuscenes',
+                     '--root'), ('train', 'config'), ('train', '--resume'),
+                     ('test', 'checkpoint'), ('evaluate', '--infos'),
+                     ('export', '--out'), ('ablate', '--data-dir'),
+                     ('diagnose-stereo', '--ann-file'), ('demo', '--data-root'),
+                     ('browse', '--out'), ('convert-instances', '--images')):
+        assert expected in names, expected
+    assert len({p[0] for p, _ in _VALUE_ARGUMENTS}) == 11
+
+
+@pytest.mark.parametrize('blank', ['', '   '])
+@pytest.mark.parametrize(
+    'prefix, action', _VALUE_ARGUMENTS,
+    ids=[' '.join(p + [a.option_strings[0] if a.option_strings else a.dest])
+         for p, a in _VALUE_ARGUMENTS])
+def test_a_blank_value_is_refused_for_every_argument(prefix, action, blank,
+                                                     capsys):
+    """``--out ''`` made make-synthetic write its world into the current
+    folder (``Path('')`` is '.'): every value of every argument, paths first
+    of all, is refused when blank, in one line naming the argument."""
+    if action.option_strings:
+        count = action.nargs if isinstance(action.nargs, int) else 1
+        argv = prefix + [action.option_strings[0]] + [blank] * count
+        shown = action.option_strings[0]
+    else:
+        # earlier positionals get a placeholder, this one the blank
+        positionals = [a for p, a in _VALUE_ARGUMENTS
+                       if p == prefix and not a.option_strings]
+        before = positionals[:positionals.index(action)]
+        argv = prefix + ['x.py'] * len(before) + [blank]
+        shown = action.metavar or action.dest
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"iabev {' '.join(prefix)}: error: argument "
+                             f'{shown}: expected a non-empty value, got '
+                             f'{blank!r}'), err

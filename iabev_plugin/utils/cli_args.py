@@ -4,13 +4,26 @@ one line naming the flag and the accepted range, before any work starts.
 
 ``int_in(low, high)`` and ``float_in(low, high)`` make argparse types;
 ``UniqueValues`` refuses a list flag with repeated values (``--seeds 0 0``
-would count one run twice).
+would count one run twice).  :func:`check_not_blank` refuses an empty or
+whitespace-only value of any flag or positional: the ``iabev`` parser
+(``iabev_plugin.cli._Parser``) applies it to every value of every
+subcommand, so no path flag can take ``''`` (which ``Path('')`` reads as the
+current folder) however it is declared.
 """
 from __future__ import annotations
 
 import argparse
 import math
 from typing import Callable, Optional
+
+
+def check_not_blank(action: argparse.Action, text: str) -> None:
+    """Raise ``argparse.ArgumentError`` naming ``action`` when ``text`` is
+    empty or only whitespace (an empty ``--out`` would write into the
+    current folder, an empty class name would match nothing)."""
+    if isinstance(text, str) and not text.strip():
+        raise argparse.ArgumentError(
+            action, f'expected a non-empty value, got {text!r}')
 
 
 def _range_text(low, high, low_open: bool = False) -> str:

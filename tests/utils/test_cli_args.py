@@ -3,7 +3,8 @@ import argparse
 
 import pytest
 
-from iabev_plugin.utils.cli_args import UniqueValues, float_in, int_in
+from iabev_plugin.utils.cli_args import (UniqueValues, check_not_blank,
+                                         float_in, int_in)
 
 
 def test_int_in():
@@ -43,3 +44,14 @@ def test_unique_values():
     assert p.parse_args(['--seeds', '0', '1', '2']).seeds == [0, 1, 2]
     with pytest.raises(Stop, match='--seeds: 0, 1 given more than once'):
         p.parse_args(['--seeds', '0', '1', '0', '1', '1'])
+
+
+def test_check_not_blank():
+    action = argparse.Action(['--out'], 'out')
+    for good in ('x', ' x ', '.', '0'):
+        check_not_blank(action, good)
+    for bad in ('', ' ', '\t\n'):
+        with pytest.raises(argparse.ArgumentError,
+                           match=r'argument --out: expected a non-empty '
+                                 r'value, got'):
+            check_not_blank(action, bad)
