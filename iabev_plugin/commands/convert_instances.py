@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import argparse
 
-from iabev_plugin.utils.cli_args import float_in
+from iabev_plugin.utils.cli_args import UniqueValues, float_in
 
 from ..structures.classes import NUSCENES_CLASSES
 
@@ -27,6 +27,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                         "root, height, width) and 'categories' (id, name)")
     p.add_argument('--out', required=True, help='output 2D instance file')
     p.add_argument('--classes', nargs='+', default=list(NUSCENES_CLASSES),
+                   choices=NUSCENES_CLASSES, action=UniqueValues,
+                   metavar='CLASS',
                    help='output classes (default: the 10 nuScenes detection classes)')
     p.add_argument('--category-map', nargs='*', type=_pair, default=[],
                    metavar='COCO_NAME=CLASS', help='rename COCO categories, e.g. person=pedestrian')
@@ -41,6 +43,11 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from ..datasets.instance_files import convert_coco_files
     from ..utils.io import check_outputs_apart
+    sources = [a for a, _ in args.category_map]
+    repeated = sorted({a for a in sources if sources.count(a) > 1})
+    if repeated:
+        raise ValueError(f'--category-map: {repeated} mapped more than once '
+                         '(each COCO name gets one class)')
     check_outputs_apart({'--out': args.out},
                         {'results file': args.results,
                          '--images file': args.images})

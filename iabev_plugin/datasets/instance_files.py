@@ -92,10 +92,35 @@ def _check_entry(entry: Mapping, classes: Sequence[str], where: str,
         check_entry_values(entry, where)
 
 
+def check_class_list(classes: Sequence[str], where: str = 'classes'
+                     ) -> None:
+    """The output classes a user gives (``--classes``): a non-empty list of
+    distinct nuScenes detection class names (a name outside them, e.g. a
+    typo, could never match a dataset class: its instances would be kept
+    in the file and silently never used).
+
+    Raises:
+        ValueError: naming ``where``, the unknown / repeated names and the
+            known ones.
+    """
+    if isinstance(classes, str) or not isinstance(classes, Sequence) \
+            or not classes:
+        raise ValueError(f'{where}: expected a non-empty list of class names, '
+                         f'got {classes!r}')
+    unknown = [c for c in classes if c not in NUSCENES_CLASSES]
+    if unknown:
+        raise ValueError(f'{where}: unknown class names {unknown}; expected '
+                         f'names among {list(NUSCENES_CLASSES)}')
+    repeated = sorted({c for c in classes if list(classes).count(c) > 1})
+    if repeated:
+        raise ValueError(f'{where}: {repeated} given more than once')
+
+
 def dump_instances2d(images: Mapping[str, Sequence[Mapping]], path: PathLike,
                      classes: Sequence[str] = NUSCENES_CLASSES) -> None:
     """Write a 2D instance file atomically (entries are validated first)."""
     check_output_file(path, '2D instance file')
+    check_class_list(classes, f'{path} (being written): classes')
     out = {}
     for img, entries in images.items():
         rows = []
@@ -200,7 +225,13 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
     for key in ('images', 'categories'):
         if key not in coco:
             raise KeyError(f"{images_source}: COCO images file lacks '{key}'")
+    check_class_list(classes, 'classes (--classes)')
     category_map = dict(category_map or {})
+    outside = {a: b for a, b in category_map.items() if b not in classes}
+    if outside:
+        raise ValueError(f'category map (--category-map) {outside}: targets '
+                         f'{sorted(set(outside.values()))} are not among the '
+                         f'output classes {list(classes)}')
     for i, im in enumerate(coco['images']):
         missing = [k for k in ('id', 'file_name', 'height', 'width')
                    if not isinstance(im, Mapping) or k not in im]
@@ -213,6 +244,12 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
         if not isinstance(c, Mapping) or 'id' not in c or 'name' not in c:
             raise KeyError(f"{images_source}: categories[{i}] lacks 'id' / "
                            "'name'")
+    coco_names = {c['name'] for c in coco['categories']}
+    unused = sorted(set(category_map) - coco_names)
+    if unused:
+        # a typo ('persn=pedestrian') would leave the real name unmapped
+        raise ValueError(f'category map (--category-map): {unused} not among '
+                         f"{images_source}'s categories {sorted(coco_names)}")
     images = {im['id']: im for im in coco['images']}
     names = {c['id']: category_map.get(c['name'], c['name']) for c in coco['categories']}
     out: Dict[str, List[dict]] = {im['file_name']: [] for im in coco['images']}

@@ -1,6 +1,7 @@
 """2D instance files: round trip, COCO converter (module and CLI), errors."""
 import argparse
 import json
+import re
 
 import numpy as np
 import pytest
@@ -122,6 +123,47 @@ def test_convert_instances_cli(tmp_path):
     got = load_instances2d(out, classes=('car', 'pedestrian'))
     assert [e['label'] for e in got['samples/CAM_FRONT/x.jpg']] == [0, 1]
     assert [e['label'] for e in got['samples/CAM_BACK/y.jpg']] == [1]
+
+
+@pytest.mark.parametrize('extra, expected', [
+    (['--classes', 'car', 'ufo'], "--classes: invalid choice: 'ufo'"),
+    (['--classes', 'car', 'car'], '--classes: car given more than once'),
+    (['--category-map', 'persn=pedestrian', '--skip-unknown'],
+     r"\['persn'\] not among .*images.json's categories"),
+    (['--category-map', 'person=pedestrian', 'person=car'],
+     r"--category-map: \['person'\] mapped more than once"),
+    (['--category-map', 'person=pedestrian', '--classes', 'car'],
+     r"targets \['pedestrian'\] are not among the output classes"),
+])
+def test_convert_instances_refuses_unknown_class_names(tmp_path, capsys,
+                                                       extra, expected):
+    """A name that no class or COCO category has (a typo) is an error that
+    names it, not a file whose instances are silently never used."""
+    from iabev_plugin.cli import main
+    rp, ip, _, _ = _coco(tmp_path)
+    out = tmp_path / 'cli.json'
+    assert main(['convert-instances', str(rp), '--images', str(ip), '--out',
+                 str(out), *extra]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(
+        'iabev convert-instances: error: '), err
+    assert re.search(expected, err[0]), err
+    assert not out.exists()
+
+
+@pytest.mark.parametrize('classes, expected', [
+    ((), 'expected a non-empty list'), ('car', 'expected a non-empty list'),
+    (('car', 'ufo'), r"unknown class names \['ufo'\]"),
+    (('car', 'bus', 'car'), r"\['car'\] given more than once")])
+def test_class_lists_are_checked_by_the_library_too(tmp_path, classes,
+                                                    expected):
+    rp, ip, _, _ = _coco(tmp_path)
+    with pytest.raises(ValueError, match=expected):
+        convert_coco_files(rp, ip, tmp_path / 'o.json', classes,
+                           skip_unknown=True)
+    with pytest.raises(ValueError, match=expected):
+        dump_instances2d({}, tmp_path / 'o.json', classes)
+    assert not (tmp_path / 'o.json').exists()
 
 
 def test_make_synthetic_cli(tmp_path):
