@@ -19,11 +19,12 @@ so bad input never leaves an output file behind.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 import pickle
 import warnings
 from pathlib import Path
-from typing import Dict, List, Sequence, Tuple, Union
+from typing import Dict, Iterator, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 from pyquaternion import Quaternion
@@ -231,6 +232,69 @@ def _find_bad_table(tables: Path) -> None:
                              "records with a 'token'")
 
 
+# Reference fields whose name is not ``<table>_token`` (the devkit's schema).
+_REFERENCE_TABLES = {
+    'first_sample_token': 'sample', 'last_sample_token': 'sample',
+    'first_annotation_token': 'sample_annotation',
+    'last_annotation_token': 'sample_annotation',
+    'attribute_tokens': 'attribute'}
+
+
+def _dangling_reference(tables: Path, token) -> Optional[str]:
+    """The text naming the record, field and table of a reference to
+    ``token`` that no record of its table has (the devkit's ``KeyError``
+    names only the token); None when no record refers to it."""
+    loaded = {name: read_json(tables / f'{name}.json', 'nuScenes table')
+              for name in NUSCENES_TABLES}
+    for name, records in loaded.items():
+        for record in records:
+            for key, value in record.items():
+                if key == 'token' or not (value == token or (
+                        isinstance(value, list) and token in value)):
+                    continue
+                if key in ('prev', 'next'):
+                    target = name
+                else:
+                    target = _REFERENCE_TABLES.get(
+                        key, key.rsplit('_token', 1)[0])
+                if target not in loaded:
+                    continue
+                size = len(loaded[target])
+                held = 'which is empty' if size == 0 else \
+                    f'which holds {size} records, none with that token'
+                return (f'nuScenes table {tables / (name + ".json")}: '
+                        f'{name} record {record.get("token")!r} has {key} '
+                        f'{token!r}, expected the token of a record of '
+                        f'{tables / (target + ".json")} ({held})')
+    return None
+
+
+def _named_reference_error(tables: Path, err: KeyError
+                           ) -> Optional[ValueError]:
+    """The ``ValueError`` naming both tables of a devkit ``KeyError`` (a
+    token missing from its table); None for a KeyError of another kind."""
+    # a token, not one of the converter's own messages (which name their
+    # record already): only then are the tables read again
+    token = err.args[0] if len(err.args) == 1 else None
+    if not isinstance(token, str) or not token or ' ' in token:
+        return None
+    named = _dangling_reference(tables, token)
+    return None if named is None else ValueError(named)
+
+
+@contextlib.contextmanager
+def _naming_dangling_references(tables: Path) -> Iterator[None]:
+    """A devkit ``KeyError`` met while converting becomes a ``ValueError``
+    naming both tables (:func:`_named_reference_error`)."""
+    try:
+        yield
+    except KeyError as err:
+        named = _named_reference_error(tables, err)
+        if named is None:
+            raise
+        raise named from err
+
+
 def load_nuscenes(root: PathLike, version: str, verbose: bool = False):
     """The devkit's ``NuScenes(version, root)`` whose failures name the
     database and the table (the devkit's own ``json.load`` error does not).
@@ -262,6 +326,9 @@ def load_nuscenes(root: PathLike, version: str, verbose: bool = False):
                          f'database: {msg}') from err
     except KeyError as err:
         _find_bad_table(tables)
+        named = _named_reference_error(tables, err)
+        if named is not None:
+            raise named from err
         raise ValueError(f'nuScenes {version} at {root}: inconsistent tables, '
                          f'a record refers to token {err} that is not in its '
                          f'table') from err
@@ -466,8 +533,6 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
             or image file (named).
         KeyError: a key frame without LIDAR_TOP or one of the six cameras.
     """
-    from nuscenes.utils.splits import create_splits_scenes
-
     from iabev_plugin.utils.io import check_file_name_part, check_outputs_apart
     root = Path(root)
     check_output_dir(out_dir, '--out')
@@ -482,6 +547,30 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
                                   'sweeps': root / 'sweeps',
                                   'maps': root / 'maps'})
     nusc = load_nuscenes(root, version, verbose=False)
+    with _naming_dangling_references(root / version):
+        results = _convert(nusc, root, version, progress)
+
+    # Written only once every split converted (bad input leaves no file),
+    # and renamed together (an interruption leaves the old set or the new).
+    out_dir = Path(out_dir)
+    paths = {split: out_dir / f'{prefix}_infos_{split}.pkl' for split in results}
+    with atomic_paths(list(paths.values())) as tmps:
+        for tmp, (split, infos) in zip(tmps, results.items()):
+            with open(tmp, 'wb') as f:
+                pickle.dump(infos, f, protocol=pickle.HIGHEST_PROTOCOL)
+    # info files written into a synthetic world are the world's to replace
+    # (make-synthetic --overwrite deletes them while unchanged)
+    from iabev_plugin.datasets.synthetic.generator import \
+        register_derived_files
+    register_derived_files(out_dir, list(paths.values()))
+    return paths
+
+
+def _convert(nusc, root: Path, version: str, progress: bool
+             ) -> Dict[str, dict]:
+    """The info documents ``{file split: {'metainfo', 'data_list'}}`` of a
+    loaded database (:func:`create_nuscenes_infos`)."""
+    from nuscenes.utils.splits import create_splits_scenes
     splits = create_splits_scenes()
     by_name = {scene['name']: scene for scene in nusc.scene}
 
@@ -525,18 +614,4 @@ def create_nuscenes_infos(root: PathLike, version: str, out_dir: PathLike,
             _link_prev(data_list, f'{version} {file_split}')
             results[file_split] = {'metainfo': dict(metainfo),
                                    'data_list': data_list}
-
-    # Written only once every split converted (bad input leaves no file),
-    # and renamed together (an interruption leaves the old set or the new).
-    out_dir = Path(out_dir)
-    paths = {split: out_dir / f'{prefix}_infos_{split}.pkl' for split in results}
-    with atomic_paths(list(paths.values())) as tmps:
-        for tmp, (split, infos) in zip(tmps, results.items()):
-            with open(tmp, 'wb') as f:
-                pickle.dump(infos, f, protocol=pickle.HIGHEST_PROTOCOL)
-    # info files written into a synthetic world are the world's to replace
-    # (make-synthetic --overwrite deletes them while unchanged)
-    from iabev_plugin.datasets.synthetic.generator import \
-        register_derived_files
-    register_derived_files(out_dir, list(paths.values()))
-    return paths
+    return results

@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import pickle
+import re
 import shutil
 from pathlib import Path
 
@@ -559,3 +560,30 @@ def test_load_infos_rejects_old_and_broken_files(synthetic_infos, tmp_path):
         load_infos(broken)
     with pytest.raises(FileNotFoundError, match='missing.pkl'):
         load_infos(tmp_path / 'missing.pkl')
+
+
+@pytest.mark.parametrize('table, referrer, field', [
+    ('sample', 'sample_annotation|sample_data|scene', 'sample_token|first_sample_token'),
+    ('ego_pose', 'sample_data', 'ego_pose_token'),
+    ('calibrated_sensor', 'sample_data', 'calibrated_sensor_token'),
+])
+def test_a_dangling_reference_names_both_tables(synthetic_infos, tmp_path,
+                                                table, referrer, field):
+    """An emptied (or short) table: the devkit's KeyError named only a token;
+    the error names the referring table file, the record and field, and the
+    table file the token was expected in."""
+    root = synthetic_infos['root']
+    version = _version(root)
+
+    def edit(name, rows):
+        return [] if name == table else rows
+
+    bad = _copy_tables(root, tmp_path / 'db', version, edit=edit)
+    out = tmp_path / 'out'
+    tables = re.escape(str(bad / version))
+    with pytest.raises(ValueError, match=(
+            rf'nuScenes table {tables}/({referrer})\.json: ({referrer}) record '
+            rf"'\w+' has ({field}) '\w+', expected the token of a record of "
+            rf'{tables}/{table}\.json \(which is empty\)')):
+        create_nuscenes_infos(bad, version, out, progress=False)
+    _assert_empty(out)
