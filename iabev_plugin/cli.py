@@ -189,6 +189,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                                             signals_as_interrupt)
     prog = ' '.join(filter(None, ('iabev', _command_name(argv))))
     pipe = None
+    console = sys.modules.get('iabev_plugin.engine.console')
+    console_before = None if console is None else console.console_state()
     try:
         show_traceback = traceback_requested()
     except ValueError as err:
@@ -223,6 +225,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         return interrupt.exit_code if isinstance(interrupt, Interrupted) \
             else 130
     finally:
+        # the console mode a command set (quiet, no bars) ends with it
+        console = sys.modules.get('iabev_plugin.engine.console')
+        if console is not None:
+            console.restore_console_state(console_before)
         if pipe is not None:
             with contextlib.suppress(BrokenPipeError):
                 pipe.flush()

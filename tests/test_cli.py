@@ -262,3 +262,28 @@ def test_a_blank_value_is_refused_for_every_argument(prefix, action, blank,
     assert err[0].startswith(f"iabev {' '.join(prefix)}: error: argument "
                              f'{shown}: expected a non-empty value, got '
                              f'{blank!r}'), err
+
+
+def test_console_state_does_not_outlive_an_in_process_command(
+        tmp_path, capsys, monkeypatch):
+    """``demo`` switches the console to quiet mode without bars before it
+    checks its paths; a second in-process call (or library use after it)
+    must not inherit that."""
+    from iabev_plugin.engine import console
+    before = console.console_state()
+    assert before['verbose'] and before['bars']
+    calls = []
+    real = console.set_bars
+
+    def spy(enabled):
+        calls.append(enabled)
+        real(enabled)
+    import iabev_plugin.commands.demo as demo
+    monkeypatch.setattr(demo, 'set_bars', spy)
+    same = str(tmp_path / 'w')
+    assert main(['demo', '--no-progress', '--work-dir', same,
+                 '--data-root', same]) == 2
+    assert calls == [False]          # the command did switch it off ...
+    assert 'iabev demo: error: ' in capsys.readouterr().err
+    assert console.console_state() == before     # ... and it ended with it
+    assert console.is_verbose()

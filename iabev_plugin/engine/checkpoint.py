@@ -129,6 +129,34 @@ def _register_atomic_hook():
                 return
             write_last_checkpoint(runner.work_dir, self.last_ckpt)
 
+        def _publish_model(self, runner, ckpt_path: str) -> None:
+            # mmengine 0.10.7's method (``published_keys``), but the
+            # published file is written to a temporary name and renamed
+            # (mmengine's save_checkpoint wrote it in place)
+            if not is_main_process():
+                return
+            import hashlib
+            import pickle
+
+            from mmengine.logging import print_log
+            from mmengine.runner import save_checkpoint
+            from mmengine.runner.checkpoint import _load_checkpoint
+            checkpoint = _load_checkpoint(ckpt_path)
+            removed = [k for k in list(checkpoint)
+                       if k not in self.published_keys]
+            for key in removed:
+                checkpoint.pop(key)
+            if removed:
+                print_log(f'Key {removed} will be removed because they are '
+                          'not found in published_keys.', logger='current')
+            sha = hashlib.sha256(pickle.dumps(checkpoint)).hexdigest()
+            final_path = osp.splitext(ckpt_path)[0] + f'-{sha[:8]}.pth'
+            with atomic_checkpoint_path(osp.dirname(final_path),
+                                        osp.basename(final_path)) as tmp:
+                save_checkpoint(checkpoint, str(tmp))
+            print_log(f'The checkpoint ({ckpt_path}) is published to '
+                      f'{final_path}.', logger='current')
+
     return AtomicCheckpointHook
 
 

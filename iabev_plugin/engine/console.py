@@ -27,7 +27,22 @@ from mmengine.hooks import Hook
 
 from iabev_plugin.registry import HOOKS
 
-_STATE = dict(verbose=True, label=None, bars=True)
+_DEFAULTS = dict(verbose=True, label=None, bars=True)
+_STATE = dict(_DEFAULTS)
+
+
+def console_state() -> dict:
+    """A copy of the console state (verbose, bars, label)."""
+    return dict(_STATE)
+
+
+def restore_console_state(state: Optional[dict] = None) -> None:
+    """Put back a :func:`console_state` (None: the library defaults).
+    ``iabev_plugin.cli.main`` calls it when a command ends, so that a
+    second in-process command (or the library use after it) does not
+    inherit the first one's ``--verbose`` / ``--no-progress``."""
+    _STATE.clear()
+    _STATE.update(_DEFAULTS if state is None else state)
 
 
 def set_verbose(verbose: bool) -> None:

@@ -102,3 +102,34 @@ def test_resume_equals_uninterrupted_run(tmp_path):
     # The resumed run continued (a different state than at iteration 4).
     at4 = _load_checkpoint(str(tmp_path / 'part' / 'iter_4.pth'))['state_dict']
     assert not torch.equal(at4['lin.weight'], resumed.model.lin.weight)
+
+
+def test_published_checkpoint_is_written_atomically(tmp_path, monkeypatch):
+    """``published_keys``: mmengine wrote the published file in place; a
+    failing write (a full disk) must leave no file under any name, and a
+    good one the published keys only."""
+    from mmengine.fileio.backends.local_backend import LocalBackend
+
+    from iabev_plugin.engine.checkpoint import AtomicCheckpointHook
+    src = tmp_path / 'iter_2.pth'
+    torch.save({'meta': {'iter': 2}, 'state_dict': {'w': torch.ones(3)},
+                'optimizer': {'x': 1}}, src)
+    hook = AtomicCheckpointHook(published_keys=['meta', 'state_dict'])
+    real_put = LocalBackend.put
+
+    def full_disk(self, obj, filepath):
+        with open(filepath, 'wb') as f:
+            f.write(obj[:10])
+        raise OSError(28, 'No space left on device', str(filepath))
+
+    monkeypatch.setattr(LocalBackend, 'put', full_disk)
+    with pytest.raises(OSError, match='No space left'):
+        hook._publish_model(None, str(src))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ['iter_2.pth']
+    monkeypatch.setattr(LocalBackend, 'put', real_put)
+    hook._publish_model(None, str(src))
+    published = [p for p in tmp_path.iterdir() if p.name != 'iter_2.pth']
+    assert len(published) == 1 and published[0].name.startswith('iter_2-')
+    doc = _load_checkpoint(str(published[0]))
+    assert sorted(doc) == ['meta', 'state_dict']
+    assert torch.equal(doc['state_dict']['w'], torch.ones(3))
