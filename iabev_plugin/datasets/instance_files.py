@@ -17,7 +17,7 @@ from pycocotools import mask as mask_utils
 
 from ..structures.classes import NUSCENES_CLASSES
 from ..utils.io import atomic_write
-from ..utils.validation import (check_integer, check_number,
+from ..utils.validation import (check_class_list, check_integer, check_number,
                                 check_output_file, check_polygons, check_rle,
                                 check_uncompressed_rle, read_json)
 
@@ -90,30 +90,6 @@ def _check_entry(entry: Mapping, classes: Sequence[str], where: str,
                          f'expected one of {list(classes)}')
     if values:
         check_entry_values(entry, where)
-
-
-def check_class_list(classes: Sequence[str], where: str = 'classes'
-                     ) -> None:
-    """The output classes a user gives (``--classes``): a non-empty list of
-    distinct nuScenes detection class names (a name outside them, e.g. a
-    typo, could never match a dataset class: its instances would be kept
-    in the file and silently never used).
-
-    Raises:
-        ValueError: naming ``where``, the unknown / repeated names and the
-            known ones.
-    """
-    if isinstance(classes, str) or not isinstance(classes, Sequence) \
-            or not classes:
-        raise ValueError(f'{where}: expected a non-empty list of class names, '
-                         f'got {classes!r}')
-    unknown = [c for c in classes if c not in NUSCENES_CLASSES]
-    if unknown:
-        raise ValueError(f'{where}: unknown class names {unknown}; expected '
-                         f'names among {list(NUSCENES_CLASSES)}')
-    repeated = sorted({c for c in classes if list(classes).count(c) > 1})
-    if repeated:
-        raise ValueError(f'{where}: {repeated} given more than once')
 
 
 def dump_instances2d(images: Mapping[str, Sequence[Mapping]], path: PathLike,

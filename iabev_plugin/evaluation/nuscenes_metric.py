@@ -23,6 +23,7 @@ from mmengine.logging import print_log
 
 from iabev_plugin.registry import METRICS
 from iabev_plugin.structures.classes import NUSCENES_CLASSES
+from iabev_plugin.utils.validation import check_class_list
 from .nuscenes_eval import (DetectionEvalConfig, DetectionResult,
                             evaluate_boxes,
                             format_summary_table, summary_to_flat)
@@ -133,6 +134,8 @@ class NuScenesDetectionMetric(BaseMetric):
                              'to keep the results file)')
         self.ann_file = ann_file
         self.data_root = data_root
+        if classes is not None:
+            check_class_list(list(classes), 'NuScenesDetectionMetric classes')
         self.classes = tuple(classes) if classes is not None else None
         self.jsonfile_prefix = jsonfile_prefix
         self.backend = backend
@@ -150,6 +153,17 @@ class NuScenesDetectionMetric(BaseMetric):
         return self._infos
 
     def _class_names(self) -> Sequence[str]:
+        dataset = tuple(self.dataset_meta['classes']) \
+            if self.dataset_meta and 'classes' in self.dataset_meta else None
+        if self.classes is not None and dataset is not None \
+                and self.classes != dataset:
+            # a label indexes the dataset's classes: another list (or
+            # order) would score every box under another name
+            raise ValueError(
+                f'NuScenesDetectionMetric classes {list(self.classes)} differ '
+                f"from the dataset's classes {list(dataset)} (the model's "
+                'labels index the latter; give the same list, in the same '
+                'order)')
         if self.classes is not None:
             return self.classes
         if self.dataset_meta and 'classes' in self.dataset_meta:

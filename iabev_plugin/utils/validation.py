@@ -614,3 +614,28 @@ def check_rigid(value: Any, where: str) -> np.ndarray:
         raise ValueError(f'{where}: expected a rigid 4x4 transform, its 3x3 '
                          'rotation is not orthonormal with determinant +1')
     return mat
+
+
+def check_class_list(classes: Sequence[str], where: str = 'classes'
+                     ) -> None:
+    """The output classes a user gives (``--classes``, an evaluator's ``classes``): a non-empty list of
+    distinct nuScenes detection class names (a name outside them, e.g. a
+    typo, could never match a dataset class: its instances would be kept
+    in the file and silently never used).
+
+    Raises:
+        ValueError: naming ``where``, the unknown / repeated names and the
+            known ones.
+    """
+    from iabev_plugin.structures.classes import NUSCENES_CLASSES
+    if isinstance(classes, str) or not isinstance(classes, Sequence) \
+            or not classes:
+        raise ValueError(f'{where}: expected a non-empty list of class names, '
+                         f'got {classes!r}')
+    unknown = [c for c in classes if c not in NUSCENES_CLASSES]
+    if unknown:
+        raise ValueError(f'{where}: unknown class names {unknown}; expected '
+                         f'names among {list(NUSCENES_CLASSES)}')
+    repeated = sorted({c for c in classes if list(classes).count(c) > 1})
+    if repeated:
+        raise ValueError(f'{where}: {repeated} given more than once')

@@ -301,3 +301,22 @@ def test_metric_rejects_unknown_token(scene, tmp_path):
                                'labels_3d': torch.zeros(0, dtype=torch.long)}}])
     with pytest.raises(KeyError, match='bogus'):
         metric.compute_metrics(metric.results)
+
+
+def test_metric_classes_are_known_names_and_the_datasets(tmp_path):
+    """An evaluator's ``classes`` with a typo, or another order than the
+    dataset's, would score every box under another name: refused."""
+    from iabev_plugin.evaluation.nuscenes_metric import NuScenesDetectionMetric
+    ann = str(tmp_path / 'infos.pkl')
+    with pytest.raises(ValueError, match=r"classes: unknown class names "
+                                         r"\['ufo'\]"):
+        NuScenesDetectionMetric(ann, classes=['car', 'ufo'])
+    with pytest.raises(ValueError, match=r"\['car'\] given more than once"):
+        NuScenesDetectionMetric(ann, classes=['car', 'car'])
+    metric = NuScenesDetectionMetric(ann, classes=['car', 'pedestrian'])
+    metric.dataset_meta = {'classes': ['pedestrian', 'car']}
+    with pytest.raises(ValueError, match=r"differ from the dataset's classes "
+                                         r"\['pedestrian', 'car'\]"):
+        metric._class_names()
+    metric.dataset_meta = {'classes': ['car', 'pedestrian']}
+    assert metric._class_names() == ('car', 'pedestrian')
