@@ -813,6 +813,78 @@ CASES: List[Case] = [
       lambda c: _export(c, c.shared['ckpt']['bevdepth'], '--cfg-options',
                         'x'), ['--cfg-options', 'x'],
       note='checked --cfg-options everywhere: safety23'),
+    # ---------------- round 3 (rel23): blank values of path flags, class
+    # names a user gives, dangling table references
+    C('ms-out-whitespace', 'make-synthetic', 'cli-paths',
+      lambda c: ['make-synthetic', '--out', '   ', '--scenes', '1',
+                 '--samples-per-scene', '1', '--cams', '1', '--image-size',
+                 '32', '64', '--no-progress'], ['--out']),
+    C('ci-images-blank', 'convert-instances', 'cli-paths',
+      lambda c: ['convert-instances', c.write('coco_results.json',
+                                              [_coco_result()]),
+                 '--images', '', '--out', c.sb / 'inst.json'], ['--images']),
+    C('cd-root-blank', 'create-data', 'cli-paths',
+      lambda c: ['create-data', 'nuscenes', '--root', '', '--out',
+                 c.sb / 'infos_out', '--no-progress'], ['--root']),
+    C('cd-prefix-whitespace', 'create-data', 'cli-paths',
+      lambda c: _create_data(c, c.world(), '--prefix', ' '), ['--prefix']),
+    C('br-out-blank', 'browse', 'cli-paths',
+      lambda c: ['browse', BEVDEPTH_CFG, '--out', ''], ['--out']),
+    C('tr-work-dir-whitespace', 'train', 'cli-paths',
+      lambda c: ['train', BEVDEPTH_CFG, '--work-dir', '  '], ['--work-dir']),
+    C('tr-resume-blank', 'train', 'cli-paths',
+      lambda c: _train(c, BEVDEPTH_CFG, '--resume', ''), ['--resume']),
+    C('te-config-blank', 'test', 'cli-paths',
+      lambda c: ['test', '', c.shared['ckpt']['bevdepth'], '--work-dir',
+                 c.sb / 'work'], ['config']),
+    C('ev-infos-whitespace', 'evaluate', 'cli-paths',
+      lambda c: _evaluate(c, _results(c), ' '), ['--infos']),
+    C('de-data-root-blank', 'demo', 'cli-paths',
+      lambda c: ['demo', '--config', BEVDEPTH_CFG, '--data-root', '',
+                 '--work-dir', c.sb / 'work', '--no-progress'],
+      ['--data-root']),
+    C('ab-data-dir-blank', 'ablate', 'cli-paths',
+      lambda c: ['ablate', '--work-dir', c.sb / 'work', '--data-dir', '',
+                 '--out', c.sb / 'fidelity.json'], ['--data-dir']),
+    C('ds-ann-file-blank', 'diagnose-stereo', 'cli-paths',
+      lambda c: ['diagnose-stereo', BEVDEPTH_CFG,
+                 c.shared['ckpt']['bevdepth'], '--ann-file', ''],
+      ['--ann-file']),
+    C('ex-out-tab', 'export', 'cli-paths',
+      lambda c: ['export', BEVDEPTH_CFG, c.shared['ckpt']['bevdepth'],
+                 '--out', '\t', '--samples', '1'], ['--out']),
+    C('ci-classes-repeated', 'convert-instances', 'cli-numbers',
+      lambda c: _ci(c, None, None, 'inst.json', '--classes', 'car', 'bus',
+                    'car'), ['--classes', 'car']),
+    C('ci-category-map-typo-source', 'convert-instances', 'cli-numbers',
+      lambda c: _ci(c, None, None, 'inst.json', '--category-map', 'cra=car',
+                    '--skip-unknown'), ['cra']),
+    C('ci-category-map-repeated', 'convert-instances', 'cli-numbers',
+      lambda c: _ci(c, None, None, 'inst.json', '--category-map', 'car=car',
+                    'car=bus'), ['--category-map']),
+    C('ci-category-map-target-not-in-classes', 'convert-instances',
+      'cli-numbers',
+      lambda c: _ci(c, None, None, 'inst.json', '--classes', 'car',
+                    '--category-map', 'car=bus'), ['bus']),
+    C('te-evaluator-classes-typo', 'test', 'config-values',
+      lambda c: _test(c, c.shared['ckpt']['bevdepth'], c.config(
+          "test_evaluator = [dict(_base_.test_evaluator[0], classes=['car', "
+          "'ufo']), _base_.test_evaluator[1]]")), ['ufo'], allow=RUN_LOGS),
+    C('te-evaluator-classes-reordered', 'test', 'config-values',
+      lambda c: _test(c, c.shared['ckpt']['bevdepth'], c.config(
+          'test_evaluator = [dict(_base_.test_evaluator[0], classes=list('
+          'reversed(_base_.class_names))), _base_.test_evaluator[1]]')),
+      ['classes'], allow=RUN_LOGS),
+    C('cd-ego-pose-table-empty', 'create-data', 'nuscenes-tables',
+      lambda c: _world_table(c, 'ego_pose', lambda r: r.clear()),
+      ['ego_pose.json']),
+    C('cd-instance-table-empty', 'create-data', 'nuscenes-tables',
+      lambda c: _world_table(c, 'instance', lambda r: r.clear()),
+      ['instance.json']),
+    C('cd-calibrated-sensor-token-dangling', 'create-data',
+      'nuscenes-tables',
+      lambda c: _world_table(c, 'sample_data', lambda r: r[-1].update(
+          calibrated_sensor_token='f' * 32)), ['calibrated_sensor.json']),
 ]
 
 
@@ -977,7 +1049,13 @@ def main(argv: Optional[List[str]] = None) -> int:
                         '; with --only none unless given)')
     parser.add_argument('--keep', action='store_true',
                         help='keep the temporary folders')
+    parser.add_argument('--case-timeout', type=float, default=CASE_TIMEOUT_S,
+                        help='seconds a case may run before it counts as '
+                        f'still working on a bad input (default '
+                        f'{CASE_TIMEOUT_S}; raise it on a loaded machine)')
     args = parser.parse_args(argv)
+    global CASE_TIMEOUT_S
+    CASE_TIMEOUT_S = args.case_timeout
     assert len({c.name for c in CASES}) == len(CASES), 'duplicate case names'
     cases = [c for c in CASES if args.only is None or any(
         fnmatch.fnmatch(c.name, p) for p in args.only)]
@@ -1018,7 +1096,7 @@ def main(argv: Optional[List[str]] = None) -> int:
                 {r['command'] for r in rows}),
             kinds={k: KINDS[k] for k in sorted({r['kind'] for r in rows})},
             wall_s=round(total, 1), fixtures_s=round(t_fixtures, 1),
-            jobs=args.jobs, machine=dict(
+            jobs=args.jobs, case_timeout_s=CASE_TIMEOUT_S, machine=dict(
                 cpu_count=os.cpu_count(), platform=platform.platform(),
                 load_average=os.getloadavg()),
             note='timings from a shared, busy machine',
