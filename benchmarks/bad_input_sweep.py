@@ -1038,6 +1038,7 @@ def table(rows: List[dict], by: str) -> str:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
+    global CASE_TIMEOUT_S
     parser = argparse.ArgumentParser(description=__doc__.split('\n')[0])
     parser.add_argument('--jobs', type=int, default=3,
                         help='cases run at once (default 3)')
@@ -1054,7 +1055,6 @@ def main(argv: Optional[List[str]] = None) -> int:
                         f'still working on a bad input (default '
                         f'{CASE_TIMEOUT_S}; raise it on a loaded machine)')
     args = parser.parse_args(argv)
-    global CASE_TIMEOUT_S
     CASE_TIMEOUT_S = args.case_timeout
     assert len({c.name for c in CASES}) == len(CASES), 'duplicate case names'
     cases = [c for c in CASES if args.only is None or any(
