@@ -109,14 +109,20 @@ def test_create_data_stays_in_its_folder(synthetic_root, tmp_path, capsys):
     for argv, expected in (
             (['--out', tmp_path / 'infos', '--prefix', '../x'],
              "--prefix '../x': expected a plain file-name part"),
-            (['--out', tmp_path / 'infos', '--prefix', ''],
-             "--prefix '': expected a plain file-name part"),
             # info files inside the database's own table folder
             (['--out', synthetic_root / 'v1.0-trainval'],
              'lies inside the database tables')):
         assert main(['create-data', 'nuscenes', '--root', str(synthetic_root),
                      '--no-progress', *map(str, argv)]) == 2
         assert expected in _one_error(capsys, 'create-data')
+    # a blank prefix is refused by the parser (as any blank value)
+    assert main(['create-data', 'nuscenes', '--root', str(synthetic_root),
+                 '--no-progress', '--out', str(tmp_path / 'infos'),
+                 '--prefix', '']) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["iabev create-data nuscenes: error: argument --prefix: "
+                   "expected a non-empty value, got '' (see iabev "
+                   'create-data nuscenes --help)']
     assert _tree(synthetic_root) == before
     assert not (tmp_path / 'x_infos_train.pkl').exists()
     assert list(tmp_path.iterdir()) == []
