@@ -93,6 +93,15 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):   # type: ignore[override]
         raise UsageError(self.prog, message)
 
+    def _get_value(self, action, arg_string):
+        # every value of every flag / positional passes here, whatever its
+        # ``type``: the one place that refuses a blank path (or name)
+        # (a subcommand's strings are checked by its own parser)
+        from iabev_plugin.utils.cli_args import check_not_blank
+        if action.nargs not in (argparse.PARSER, argparse.REMAINDER):
+            check_not_blank(action, arg_string)
+        return super()._get_value(action, arg_string)
+
 
 def traceback_requested(environ=None) -> bool:
     """``IABEV_TRACEBACK`` read as a boolean (1/0, true/false, yes/no, on/off).
@@ -180,6 +189,8 @@ def main(argv: Optional[List[str]] = None) -> int:
                                             signals_as_interrupt)
     prog = ' '.join(filter(None, ('iabev', _command_name(argv))))
     pipe = None
+    console = sys.modules.get('iabev_plugin.engine.console')
+    console_before = None if console is None else console.console_state()
     try:
         show_traceback = traceback_requested()
     except ValueError as err:
@@ -214,6 +225,10 @@ def main(argv: Optional[List[str]] = None) -> int:
         return interrupt.exit_code if isinstance(interrupt, Interrupted) \
             else 130
     finally:
+        # the console mode a command set (quiet, no bars) ends with it
+        console = sys.modules.get('iabev_plugin.engine.console')
+        if console is not None:
+            console.restore_console_state(console_before)
         if pipe is not None:
             with contextlib.suppress(BrokenPipeError):
                 pipe.flush()

@@ -193,3 +193,97 @@ def test_an_interrupt_that_a_library_turned_into_another_error(monkeypatch,
     assert capsys.readouterr().err.strip().splitlines() == [
         'iabev convert-instances: interrupted by SIGTERM; partial output '
         'removed']
+
+
+def _value_arguments():
+    """``(argv prefix, action)`` of every flag / positional that takes a
+    value, in every (nested) subcommand of the real parser: a flag added
+    later is in this list without anyone writing it down."""
+    import argparse
+
+    from iabev_plugin.cli import build_parser
+
+    found = []
+
+    def walk(parser, prefix):
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, prefix + [name])
+            elif action.nargs != 0 and not isinstance(
+                    action, argparse._HelpAction):
+                found.append((prefix, action))
+    walk(build_parser(), [])
+    return found
+
+
+_VALUE_ARGUMENTS = _value_arguments()
+
+
+def test_the_value_argument_list_holds_every_path_flag():
+    """A guard on the generator below: it sees the subcommands' path flags
+    (nested ``create-data nuscenes`` included)."""
+    names = {(' '.join(p), a.option_strings[0] if a.option_strings else a.dest)
+             for p, a in _VALUE_ARGUMENTS}
+    for expected in (('make-synthetic', '--out'), ('create-data nuscenes',
+                     '--root'), ('train', 'config'), ('train', '--resume'),
+                     ('test', 'checkpoint'), ('evaluate', '--infos'),
+                     ('export', '--out'), ('ablate', '--data-dir'),
+                     ('diagnose-stereo', '--ann-file'), ('demo', '--data-root'),
+                     ('browse', '--out'), ('convert-instances', '--images')):
+        assert expected in names, expected
+    assert len({p[0] for p, _ in _VALUE_ARGUMENTS}) == 11
+
+
+@pytest.mark.parametrize('blank', ['', '   '])
+@pytest.mark.parametrize(
+    'prefix, action', _VALUE_ARGUMENTS,
+    ids=[' '.join(p + [a.option_strings[0] if a.option_strings else a.dest])
+         for p, a in _VALUE_ARGUMENTS])
+def test_a_blank_value_is_refused_for_every_argument(prefix, action, blank,
+                                                     capsys):
+    """``--out ''`` made make-synthetic write its world into the current
+    folder (``Path('')`` is '.'): every value of every argument, paths first
+    of all, is refused when blank, in one line naming the argument."""
+    if action.option_strings:
+        count = action.nargs if isinstance(action.nargs, int) else 1
+        argv = prefix + [action.option_strings[0]] + [blank] * count
+        shown = action.option_strings[0]
+    else:
+        # earlier positionals get a placeholder, this one the blank
+        positionals = [a for p, a in _VALUE_ARGUMENTS
+                       if p == prefix and not a.option_strings]
+        before = positionals[:positionals.index(action)]
+        argv = prefix + ['x.py'] * len(before) + [blank]
+        shown = action.metavar or action.dest
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1, err
+    assert err[0].startswith(f"iabev {' '.join(prefix)}: error: argument "
+                             f'{shown}: expected a non-empty value, got '
+                             f'{blank!r}'), err
+
+
+def test_console_state_does_not_outlive_an_in_process_command(
+        tmp_path, capsys, monkeypatch):
+    """``demo`` switches the console to quiet mode without bars before it
+    checks its paths; a second in-process call (or library use after it)
+    must not inherit that."""
+    from iabev_plugin.engine import console
+    before = console.console_state()
+    assert before['verbose'] and before['bars']
+    calls = []
+    real = console.set_bars
+
+    def spy(enabled):
+        calls.append(enabled)
+        real(enabled)
+    import iabev_plugin.commands.demo as demo
+    monkeypatch.setattr(demo, 'set_bars', spy)
+    same = str(tmp_path / 'w')
+    assert main(['demo', '--no-progress', '--work-dir', same,
+                 '--data-root', same]) == 2
+    assert calls == [False]          # the command did switch it off ...
+    assert 'iabev demo: error: ' in capsys.readouterr().err
+    assert console.console_state() == before     # ... and it ended with it
+    assert console.is_verbose()

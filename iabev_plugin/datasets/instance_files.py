@@ -17,7 +17,7 @@ from pycocotools import mask as mask_utils
 
 from ..structures.classes import NUSCENES_CLASSES
 from ..utils.io import atomic_write
-from ..utils.validation import (check_integer, check_number,
+from ..utils.validation import (check_class_list, check_integer, check_number,
                                 check_output_file, check_polygons, check_rle,
                                 check_uncompressed_rle, read_json)
 
@@ -96,6 +96,7 @@ def dump_instances2d(images: Mapping[str, Sequence[Mapping]], path: PathLike,
                      classes: Sequence[str] = NUSCENES_CLASSES) -> None:
     """Write a 2D instance file atomically (entries are validated first)."""
     check_output_file(path, '2D instance file')
+    check_class_list(classes, f'{path} (being written): classes')
     out = {}
     for img, entries in images.items():
         rows = []
@@ -200,7 +201,13 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
     for key in ('images', 'categories'):
         if key not in coco:
             raise KeyError(f"{images_source}: COCO images file lacks '{key}'")
+    check_class_list(classes, 'classes (--classes)')
     category_map = dict(category_map or {})
+    outside = {a: b for a, b in category_map.items() if b not in classes}
+    if outside:
+        raise ValueError(f'category map (--category-map) {outside}: targets '
+                         f'{sorted(set(outside.values()))} are not among the '
+                         f'output classes {list(classes)}')
     for i, im in enumerate(coco['images']):
         missing = [k for k in ('id', 'file_name', 'height', 'width')
                    if not isinstance(im, Mapping) or k not in im]
@@ -213,6 +220,12 @@ def convert_coco_results(results: Iterable[Mapping], coco: Mapping,
         if not isinstance(c, Mapping) or 'id' not in c or 'name' not in c:
             raise KeyError(f"{images_source}: categories[{i}] lacks 'id' / "
                            "'name'")
+    coco_names = {c['name'] for c in coco['categories']}
+    unused = sorted(set(category_map) - coco_names)
+    if unused:
+        # a typo ('persn=pedestrian') would leave the real name unmapped
+        raise ValueError(f'category map (--category-map): {unused} not among '
+                         f"{images_source}'s categories {sorted(coco_names)}")
     images = {im['id']: im for im in coco['images']}
     names = {c['id']: category_map.get(c['name'], c['name']) for c in coco['categories']}
     out: Dict[str, List[dict]] = {im['file_name']: [] for im in coco['images']}
