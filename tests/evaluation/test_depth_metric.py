@@ -38,7 +38,7 @@ def random_sample(rng, n=3, h=16, w=24):
 def test_depth_metric_matches_direct_formula():
     rng = np.random.default_rng(0)
     samples = [random_sample(rng) for _ in range(5)]
-    metric = METRICS.build(dict(type='DepthMetric'))
+    metric = METRICS.build(dict(type='iabev.DepthMetric'))
     evaluator = Evaluator(metric)
     for i in range(0, 5, 2):                # batches of 2, 2, 1
         evaluator.process([BaseDataElement(
@@ -56,7 +56,7 @@ def test_depth_metric_matches_direct_formula():
 
 
 def test_depth_metric_rejects_bad_shapes():
-    metric = METRICS.build(dict(type='DepthMetric'))
+    metric = METRICS.build(dict(type='iabev.DepthMetric'))
     with pytest.raises(ValueError, match='gt_depth_box'):
         metric.process(None, [{'pred_depth': np.ones((2, 4, 4)),
                                'gt_depth': np.ones((2, 4, 4)),

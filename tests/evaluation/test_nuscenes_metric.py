@@ -165,7 +165,7 @@ def scene(tmp_path_factory):
 
 def run_metric(scene, backend_dir, as_elements):
     nusc, gt, pred, tokens, infos_path, _ = scene
-    metric = METRICS.build(dict(type='NuScenesDetectionMetric',
+    metric = METRICS.build(dict(type='iabev.NuScenesDetectionMetric',
                                 ann_file=str(infos_path),
                                 jsonfile_prefix=str(backend_dir)))
     samples = data_samples(nusc, pred, tokens, as_elements)
@@ -292,7 +292,7 @@ def test_cli_evaluate_rejects_bad_tokens(scene):
 
 def test_metric_rejects_unknown_token(scene, tmp_path):
     _, _, _, _, infos_path, _ = scene
-    metric = METRICS.build(dict(type='NuScenesDetectionMetric',
+    metric = METRICS.build(dict(type='iabev.NuScenesDetectionMetric',
                                 ann_file=str(infos_path)))
     metric.process(None, [{'token': 'bogus', 'sample_idx': 0,
                            'pred_instances_3d': {

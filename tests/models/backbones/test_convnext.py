@@ -120,7 +120,7 @@ def test_pretrained_load_and_forward_match_reference(tmp_path):
                               'dims': SMALL_ARCH['channels']})
     path = tmp_path / 'convnext.pth'
     torch.save(sd, path)
-    model = MODELS.build(dict(type='ConvNeXt', arch=SMALL_ARCH, init_cfg=dict(
+    model = MODELS.build(dict(type='iabev.ConvNeXt', arch=SMALL_ARCH, init_cfg=dict(
         type='Pretrained', checkpoint=str(path))))
     model.init_weights()
     assert sorted(model.pretrained_report.ignored) == [

@@ -20,7 +20,7 @@ def _basic_block_params(c_in, c, with_down):
 
 
 def test_bevdepth_encoder_shapes_and_size():
-    enc = MODELS.build(dict(type='BEVEncoder', trunk=BEVDEPTH_TRUNK,
+    enc = MODELS.build(dict(type='iabev.BEVEncoder', trunk=BEVDEPTH_TRUNK,
                             neck=BEVDEPTH_NECK)).eval()
     default = BEVEncoder()           # the defaults are BEVDepth's config
     assert [p.shape for p in default.parameters()] == [p.shape for p in enc.parameters()]

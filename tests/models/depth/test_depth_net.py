@@ -13,7 +13,7 @@ B, N, C_IN, MID, CTX, D, H, W = 2, 3, 12, 16, 5, 7, 4, 6
 
 def _net(**kwargs):
     torch.manual_seed(0)
-    return MODELS.build(dict(type='DepthNet', in_channels=C_IN, mid_channels=MID,
+    return MODELS.build(dict(type='iabev.DepthNet', in_channels=C_IN, mid_channels=MID,
                              context_channels=CTX, depth_channels=D, **kwargs))
 
 

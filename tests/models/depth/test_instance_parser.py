@@ -48,7 +48,7 @@ def rect(hw, y0, y1, x0, x1):
 
 
 def test_registered_and_validates_args():
-    parser = MODELS.build(dict(type='InstanceParser', stride=8))
+    parser = MODELS.build(dict(type='iabev.InstanceParser', stride=8))
     assert isinstance(parser, InstanceParser) and parser.stride == 8
     with pytest.raises(ValueError, match='mask_threshold'):
         InstanceParser(mask_threshold=0.0)

@@ -442,7 +442,7 @@ def test_spconv_backend_forward_matches_torch():
 
 # ----------------------------------------------------------------- config --
 def test_registry_and_bad_input():
-    sbl = MODELS.build(dict(type='SelfBoostingStereo', in_channels=CHANNELS))
+    sbl = MODELS.build(dict(type='iabev.SelfBoostingStereo', in_channels=CHANNELS))
     assert isinstance(sbl, SelfBoostingStereo)
     assert sbl.num_hypotheses[:2] == (12, 20) and sbl.rounds == 2
     for bad in (dict(rounds=4), dict(cost='l1'), dict(score='mlp'),

@@ -31,7 +31,7 @@ def _depth_cfg(**kw):
 
 def _spm(mode='category', seed=0, randomise=True, **kw):
     torch.manual_seed(seed)
-    net = MODELS.build(dict(type='StructuralPriorsDepthNet',
+    net = MODELS.build(dict(type='iabev.StructuralPriorsDepthNet',
                             depth_net=_depth_cfg(), num_groups=G,
                             decoder_mode=mode, **kw))
     if randomise and net.decoders is not None:  # leave the zero init

@@ -103,7 +103,7 @@ def test_loss_equals_numpy_bce():
     probs = depth_bce_loss(logits.softmax(1), gt, TINY_BINS, downsample=2,
                            pred_type='probs')
     assert probs.item() == pytest.approx(ref, rel=1e-5)
-    module = MODELS.build(dict(type='DepthBCELoss', loss_weight=3.0,
+    module = MODELS.build(dict(type='iabev.DepthBCELoss', loss_weight=3.0,
                                depth_bins=TINY_BINS, downsample=2))
     assert module(logits, gt.view(1, 2, 4, 4)).item() == pytest.approx(3 * ref, rel=1e-5)
 

@@ -27,7 +27,7 @@ def test_matches_direct_formula_all_reductions():
     pred, target = _inputs()
     ref = _direct(pred, target)
     p, t = torch.from_numpy(pred), torch.from_numpy(target)
-    loss = MODELS.build(dict(type='GaussianFocalLoss', reduction='none'))
+    loss = MODELS.build(dict(type='iabev.GaussianFocalLoss', reduction='none'))
     np.testing.assert_allclose(loss(p, t).numpy(), ref, rtol=1e-5, atol=1e-7)
     mean = GaussianFocalLoss(reduction='mean', loss_weight=2.0)
     assert float(mean(p, t)) == pytest.approx(2 * ref.mean(), rel=1e-5)

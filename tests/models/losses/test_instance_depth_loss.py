@@ -263,7 +263,7 @@ def test_float32_under_autocast():
 def test_loss_falls_when_fitting_logits():
     objects, logits, depth, box = random_case(4)
     logits = logits.clone().requires_grad_(True)
-    loss = MODELS.build(dict(type='InstanceDepthLoss'))
+    loss = MODELS.build(dict(type='iabev.InstanceDepthLoss'))
     opt = torch.optim.Adam([logits], lr=0.2)
     first = None
     for _ in range(40):

@@ -17,7 +17,7 @@ def _features(channels, strides, h, w, n=2, seed=0):
 
 
 def test_bevdepth_image_neck_shapes():
-    neck = MODELS.build(dict(type='SECONDFPN', in_channels=[256, 512, 1024, 2048],
+    neck = MODELS.build(dict(type='iabev.SECONDFPN', in_channels=[256, 512, 1024, 2048],
                              upsample_strides=[0.25, 0.5, 1, 2],
                              out_channels=[128, 128, 128, 128]))
     neck.init_weights()
