@@ -24,6 +24,22 @@ import resource
 import time
 
 
+def parse_overrides(items):
+    """``KEY=VALUE`` strings -> dict; a value is a Python literal where it
+    parses as one (``(0, 0)``, ``1e-3``, ``False``), else the string."""
+    import ast
+    out = {}
+    for item in items:
+        key, sep, value = item.partition('=')
+        if not sep or not key:
+            raise SystemExit(f'--cfg-options: expected KEY=VALUE, got {item!r}')
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
     p.add_argument('--config', required=True)
@@ -34,6 +50,13 @@ def main() -> None:
     p.add_argument('--load-from', default=None)
     p.add_argument('--seed', type=int, default=0)
     p.add_argument('--tag', required=True)
+    p.add_argument('--note', default='',
+                   help='what else ran on the machine (recorded)')
+    p.add_argument('--cfg-options', nargs='+', default=[],
+                   metavar='KEY=VALUE',
+                   help='config overrides (mmengine dotted keys, list items '
+                   'by index, values as Python literals), e.g. the lever '
+                   '`train_dataloader.dataset.pipeline.3.rot_lim=(0,0)`')
     p.add_argument('--work-dir', default='work_dirs/demo_schedule_search')
     p.add_argument('--out', default='benchmarks/results/demo_schedule_search.json')
     args = p.parse_args()
@@ -41,7 +64,10 @@ def main() -> None:
     import iabev_plugin  # noqa: F401
     from iabev_plugin.apis.training import MIN_LR, train_then_test
 
+    overrides = parse_overrides(args.cfg_options)
+
     def prepare(cfg):
+        cfg.merge_from_dict(overrides)
         cfg.optim_wrapper.optimizer.lr = args.lr
         cfg.train_cfg.max_iters = args.iters
         cfg.param_scheduler = [
@@ -61,13 +87,14 @@ def main() -> None:
     record = dict(
         tag=args.tag, config=args.config, data_root=args.data_root,
         lr=args.lr, iters=args.iters, warmup=args.warmup,
+        cfg_options=overrides,
         load_from=args.load_from, seed=args.seed,
         cpu_threads=result['cpu_threads'],
         train_seconds=result['train_seconds'],
         test_seconds=result['test_seconds'],
         process_cpu_seconds=cpu, wall_seconds=time.time() - t0,
         load_average=list(os.getloadavg()),
-        note='shared machine (other jobs running): wall times are inflated',
+        note=args.note,
         metrics={k: v for k, v in result['metrics'].items()
                  if k.startswith(('NuScenes/mAP', 'NuScenes/NDS',
                                   'depth/AbsRel', 'depth/fg_AbsRel'))},
