@@ -1,7 +1,9 @@
 """How close the demo's train step runs to the CPU's float32 matmul limit.
 
 For the demo configs (BEVDepth and IA-BEV, the CPU R18 configs that
-``iabev demo`` trains), on one real batch of a synthetic world:
+``iabev demo`` trains; ``--head`` picks the light-head pair the demo trains
+by default, the full-head pair of the fidelity protocol, or both), on one
+real batch of a synthetic world:
 
 1. **FLOPs per train step** (forward + backward) with
    ``torch.utils.flop_counter.FlopCounterMode``, per model component
@@ -239,11 +241,20 @@ def print_table(res: dict, isa: str) -> None:
               f"{r['gflops']:.1f} | {r['ratio']:.2f} |")
 
 
+def demo_configs(head: str) -> dict:
+    """``name -> config`` of the demo's pairs: ``head`` 'light', 'full' or
+    'both' (:data:`iabev_plugin.apis.demo.DEMO_CONFIGS`)."""
+    from iabev_plugin.apis.demo import DEMO_CONFIGS
+    heads = list(DEMO_CONFIGS) if head == 'both' else [head]
+    return {f'{shown} ({h} head)': DEMO_CONFIGS[h][key]
+            for h in heads
+            for shown, key in (('BEVDepth', 'bevdepth'), ('IA-BEV', 'iabev'))}
+
+
 def child(args) -> int:
     import torch
     torch.set_num_threads(args.threads)
-    from bench_train_step_speed import CONFIGS
-    configs = dict(CONFIGS)
+    configs = demo_configs(args.head)
     out = {name: measure(name, str(REPO / cfg), args.data_root, args.steps,
                          args.warmup) for name, cfg in configs.items()}
     sys.stdout.write("\n")
@@ -259,6 +270,9 @@ def main() -> int:
     p.add_argument('--warmup', type=int, default=2)
     p.add_argument('--isa', choices=['native', 'avx2', 'both'],
                    default='both')
+    p.add_argument('--head', choices=['light', 'full', 'both'],
+                   default='both',
+                   help="the demo's config pairs to measure (default both)")
     p.add_argument('--child', action='store_true', help=argparse.SUPPRESS)
     p.add_argument('--output', default=str(
         REPO / 'benchmarks/results/train_step_flops.json'))
@@ -283,7 +297,8 @@ def main() -> int:
                 env.pop(key, None)
         cmd = [sys.executable, __file__, '--child', '--data-root',
                args.data_root, '--threads', str(args.threads), '--steps',
-               str(args.steps), '--warmup', str(args.warmup)]
+               str(args.steps), '--warmup', str(args.warmup), '--head',
+               args.head]
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
         if proc.returncode != 0:
             sys.stderr.write(proc.stderr[-4000:])
@@ -294,6 +309,7 @@ def main() -> int:
             print_table(res, isa)
     from iabev_plugin.utils.io import atomic_write
     record = dict(benchmark='train_step_flops', threads=args.threads,
+                  head=args.head, configs=demo_configs(args.head),
                   steps=args.steps, warmup=args.warmup,
                   python=platform.python_version(),
                   load_average=os.getloadavg(), results=results,

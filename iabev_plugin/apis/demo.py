@@ -24,10 +24,27 @@ import numpy as np
 
 from iabev_plugin.utils import atomic_write
 
-DEFAULT_CONFIG = ('configs/iabev/'
-                  'iabev-2key_r18_secondfpn_1xb2-1000it_synthetic-cpu.py')
-BASELINE_CONFIG = ('configs/bevdepth/'
-                   'bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py')
+# The demo's two configs by centre head.  'light' (default): regression
+# branches without their hidden convolution (learns faster in the demo's
+# short schedules and steps faster; chosen on the pre-training world, see the
+# light BEVDepth config's header); 'full': BEVDepth's head, the configs of
+# the fidelity protocol (`iabev ablate`).
+DEMO_CONFIGS = {
+    'light': dict(
+        iabev='configs/iabev/'
+        'iabev-2key-lighthead_r18_secondfpn_1xb2-1000it_synthetic-cpu.py',
+        bevdepth='configs/bevdepth/'
+        'bevdepth-2key-lighthead_r18_secondfpn_1xb2-1600it_synthetic-cpu.py'),
+    'full': dict(
+        iabev='configs/iabev/'
+        'iabev-2key_r18_secondfpn_1xb2-1000it_synthetic-cpu.py',
+        bevdepth='configs/bevdepth/'
+        'bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py'),
+}
+HEADS = tuple(DEMO_CONFIGS)
+HEAD = 'light'
+DEFAULT_CONFIG = DEMO_CONFIGS[HEAD]['iabev']
+BASELINE_CONFIG = DEMO_CONFIGS[HEAD]['bevdepth']
 # the warm start's config; None: the baseline config (a higher learning rate
 # for it, 4e-3, learned slower on the pre-training world: README, "The demo")
 WARM_START_CONFIG: Optional[str] = None
@@ -37,12 +54,13 @@ NUM_PICTURES = 2           # val samples drawn into the work dir
 PICTURE_SCORE_THR = 0.3    # predictions drawn above this score
 # The protocol in miniature (run_demo): sized so that a first run (both worlds
 # rendered, the warm start trained) fits 20 minutes and a second run (worlds
-# and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32, at the
-# times measured on the issue's AMD EPYC (BEVDepth ~1.0 s/it, IA-BEV ~1.25
-# s/it at 2 threads in the demo's loop; install ~60 s, worlds ~97 s).  Set
-# by that budget, not by results on the demo world's val; more warm start
-# detects better (800 + 150: BEVDepth mAP 0.057) but does not fit (README,
-# "The demo"; benchmarks/results/demo_warm_start_length_2026-12-22.json).
+# and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32.  Set by
+# that budget, not by results on the demo world's val: the light head's step
+# is 0.77x the full head's for BEVDepth, 0.91x for IA-BEV
+# (benchmarks/results/train_step_flops_lighthead.json); at the full head's
+# times measured on the issue's AMD EPYC (warm start 0.93 s/it, arms 127 s and
+# 155 s for 120 iterations, install 70 s, worlds 100 s) a 900-iteration warm
+# start and 120 per arm come to about 18 minutes there (README, "The demo").
 PRETRAIN_SEED = 23         # the pre-training world: the demo's, another seed
 # Where the warm start trains: 'pretrain' (default), a pre-training world of
 # another seed (the fidelity protocol in miniature, `iabev ablate`'s design),
@@ -53,7 +71,7 @@ PRETRAIN_SEED = 23         # the pre-training world: the demo's, another seed
 # design stays the default (README, "The demo").
 WARM_START_WORLDS = ('pretrain', 'demo')
 WARM_START_WORLD = 'pretrain'
-WARM_START_ITERS = 600
+WARM_START_ITERS = 900
 FINE_TUNE_ITERS = 120
 
 # Keys printed in the summary table, in this order.

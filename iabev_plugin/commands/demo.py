@@ -10,8 +10,8 @@ from iabev_plugin.engine.console import (add_verbose_argument, set_bars,
 
 
 def add_parser(sub) -> None:
-    from iabev_plugin.apis.demo import (BASELINE_CONFIG, DEFAULT_CONFIG,
-                                        DEFAULT_WORLD, FINE_TUNE_ITERS,
+    from iabev_plugin.apis.demo import (DEFAULT_WORLD, DEMO_CONFIGS,
+                                        FINE_TUNE_ITERS, HEAD, HEADS,
                                         PRETRAIN_SEED, WARM_START_CONFIG,
                                         WARM_START_WORLD, WARM_START_WORLDS,
                                         WARM_START_ITERS)
@@ -19,10 +19,17 @@ def add_parser(sub) -> None:
         'demo', help='render the synthetic worlds; train a BEVDepth warm start '
         'on one (cached), fine-tune BEVDepth and IA-BEV from it at an equal '
         'budget on the other, evaluate both on its val split, draw')
-    p.add_argument('--config', default=DEFAULT_CONFIG,
-                   help='the IA-BEV config')
-    p.add_argument('--baseline-config', default=BASELINE_CONFIG,
-                   help='the BEVDepth config (warm start and baseline arm)')
+    p.add_argument('--head', choices=HEADS, default=HEAD,
+                   help="the centre head of both default configs: 'light' "
+                   '(default; regression branches without their hidden '
+                   "convolution, learns faster in the demo's schedule) or "
+                   "'full' (BEVDepth's, the fidelity protocol's configs)")
+    p.add_argument('--config', default=None,
+                   help='the IA-BEV config (default: by --head, '
+                   f"{DEMO_CONFIGS[HEAD]['iabev']})")
+    p.add_argument('--baseline-config', default=None,
+                   help='the BEVDepth config (warm start and baseline arm; '
+                   f"default: by --head, {DEMO_CONFIGS[HEAD]['bevdepth']})")
     p.add_argument('--work-dir', default='work_dirs/demo')
     p.add_argument('--data-root', default='data/synthetic_demo')
     p.add_argument('--scenes', type=int_in(1), default=DEFAULT_WORLD['num_scenes'])
@@ -73,11 +80,15 @@ def run(args: argparse.Namespace) -> int:
     check_outputs_apart({'--work-dir': args.work_dir},
                         {'--data-root': args.data_root,
                          '--pretrain-data-root': args.pretrain_data_root})
+    from iabev_plugin.apis.demo import DEMO_CONFIGS
+    configs = DEMO_CONFIGS[args.head]
     run_demo(work_dir=args.work_dir, data_root=args.data_root,
-             config=args.config, cfg_options=args.cfg_options,
+             config=args.config or configs['iabev'],
+             cfg_options=args.cfg_options,
              num_scenes=args.scenes, samples_per_scene=args.samples_per_scene,
              image_size=args.image_size, seed=args.seed,
-             compare=args.compare, baseline_config=args.baseline_config,
+             compare=args.compare,
+             baseline_config=args.baseline_config or configs['bevdepth'],
              warm_start_config=args.warm_start_config,
              progress=not args.no_progress, from_scratch=args.from_scratch,
              pretrain_data_root=args.pretrain_data_root,

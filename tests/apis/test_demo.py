@@ -127,7 +127,7 @@ def test_the_warm_start_cache_is_keyed_by_content_not_file_name(
     monkeypatch.setattr(demo, 'config_digest', REAL_DIGEST)
     old = str(REPO / 'configs/bevdepth/bevdepth_r18_2key_synthetic_cpu.py')
     assert '# ALIAS (old name' in Path(old).read_text()
-    new = str(REPO / demo.BASELINE_CONFIG)
+    new = str(REPO / demo.DEMO_CONFIGS['full']['bevdepth'])
     assert REAL_DIGEST(old) == REAL_DIGEST(new)
     pre = str(tmp_path / 'pre')
     first = demo.warm_start(pre, old, 7, 0)

@@ -56,3 +56,15 @@ def test_flops_per_component_forward_and_backward():
     assert result['total'] == counter.get_total_flops()
     # the forwards are restored
     assert 'wrapped' not in model.img_backbone.forward.__qualname__
+
+
+def test_head_choice_names_the_demo_pairs():
+    from iabev_plugin.apis.demo import DEMO_CONFIGS
+    both = bench.demo_configs('both')
+    assert both == {**bench.demo_configs('light'), **bench.demo_configs('full')}
+    assert bench.demo_configs('light') == {
+        'BEVDepth (light head)': DEMO_CONFIGS['light']['bevdepth'],
+        'IA-BEV (light head)': DEMO_CONFIGS['light']['iabev']}
+    assert len(both) == 4 and all(
+        (Path(__file__).resolve().parents[2] / c).is_file()
+        for c in both.values())

@@ -37,7 +37,14 @@ NAMED = [p for p in MODEL_CONFIGS if not _is_alias(p)]
 
 
 def test_there_are_new_names_and_aliases():
-    assert len(NAMED) >= 30 and len(ALIASES) == len(NAMED)
+    # every config of the rename has its old name; configs added after it
+    # (the demo's light-head pair) have none
+    targets = {ALIAS.search(a.read_text())['target'] for a in ALIASES}
+    assert len(NAMED) >= 30 and len(ALIASES) == len(targets) >= 30
+    newer = {p.name for p in NAMED} - targets
+    assert newer == {
+        'bevdepth-2key-lighthead_r18_secondfpn_1xb2-1600it_synthetic-cpu.py',
+        'iabev-2key-lighthead_r18_secondfpn_1xb2-1000it_synthetic-cpu.py'}
 
 
 @pytest.mark.parametrize('path', NAMED, ids=lambda p: p.name)

@@ -34,6 +34,10 @@ IABEV_PAIRS = [
     ('iabev/iabev_r18_2key_synthetic_cpu.py',
      'bevdepth/bevdepth_r18_2key_synthetic_cpu.py'),
     ('tests/iabev_tiny_synthetic.py', 'tests/bevdepth_tiny_synthetic.py'),
+    # the demo's light-head pair
+    ('iabev/iabev-2key-lighthead_r18_secondfpn_1xb2-1000it_synthetic-cpu.py',
+     'bevdepth/'
+     'bevdepth-2key-lighthead_r18_secondfpn_1xb2-1600it_synthetic-cpu.py'),
 ]
 # The only model keys IA-BEV may change (prefixes of flattened keys) and the
 # config variables it may add (sizes of the stereo branch).
@@ -47,7 +51,17 @@ IABEV_VARIABLES = ('stereo_channels', 'stereo_groups', 'stereo_conv_channels')
 # more on 2 cores; the demo has a 15-minute budget), and nothing else.
 SCHEDULE_KEYS = ('max_iters', 'param_scheduler', 'train_cfg.max_iters',
                  'train_cfg.val_interval', 'default_hooks.checkpoint.interval')
-CPU_DEMO_IABEV = 'iabev/iabev_r18_2key_synthetic_cpu.py'
+CPU_DEMO_IABEVS = (
+    'iabev/iabev_r18_2key_synthetic_cpu.py',
+    'iabev/iabev-2key-lighthead_r18_secondfpn_1xb2-1000it_synthetic-cpu.py')
+# the demo's light-head configs and the full-head configs they change
+LIGHT_HEAD_PAIRS = [
+    ('bevdepth/bevdepth-2key-lighthead_r18_secondfpn_1xb2-1600it_'
+     'synthetic-cpu.py',
+     'bevdepth/bevdepth-2key_r18_secondfpn_1xb2-1600it_synthetic-cpu.py'),
+    ('iabev/iabev-2key-lighthead_r18_secondfpn_1xb2-1000it_synthetic-cpu.py',
+     'iabev/iabev-2key_r18_secondfpn_1xb2-1000it_synthetic-cpu.py'),
+]
 
 # Parameter counts in closed form (BEVDepth R50 widths of
 # configs/_base_/models/bevdepth_r50.py).
@@ -248,11 +262,11 @@ def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
     changed = _differing(ia, base)
     assert changed, 'the configs are identical'
     allowed = IABEV_VARIABLES + (
-        SCHEDULE_KEYS if iabev_rel == CPU_DEMO_IABEV else ())
+        SCHEDULE_KEYS if iabev_rel in CPU_DEMO_IABEVS else ())
     outside = {k for k in changed
                if not k.startswith(IABEV_MODEL_KEYS) and k not in allowed}
     assert not outside, sorted(outside)
-    if iabev_rel == CPU_DEMO_IABEV:
+    if iabev_rel in CPU_DEMO_IABEVS:
         cfg = _load(iabev_rel)
         assert cfg.train_cfg.max_iters == cfg.max_iters == \
             cfg.param_scheduler[-1].end == cfg.default_hooks.checkpoint.interval
@@ -270,6 +284,34 @@ def test_iabev_differs_from_its_bevdepth_parent_only_in_depth_parts(
         assert steps.index('LoadInstances2D') < steps.index(
             'PackTemporalInputs'), steps
     assert list(cfg_ia.model.stereo.num_hypotheses[:2]) == [12, 20]   # L0, L1
+
+
+@pytest.mark.parametrize('light_rel,full_rel', LIGHT_HEAD_PAIRS)
+def test_light_head_configs_change_only_the_regression_branches(
+        light_rel, full_rel, scope):
+    light, full = _flat_config(light_rel), _flat_config(full_rel)
+    changed = _differing(light, full)
+    assert changed and all(k.startswith(('light_common_heads.',
+                                         'model.bbox_head.common_heads.'))
+                           for k in changed), sorted(changed)
+    heads = _load(light_rel).model.bbox_head.common_heads
+    assert {k: tuple(v) for k, v in heads.items()} == dict(
+        reg=(2, 1), height=(1, 1), dim=(3, 1), rot=(2, 1), vel=(2, 1))
+    # built: the heatmap branches keep their hidden convolution, every
+    # regression branch is its final 3x3 convolution alone (32 -> channels)
+    head = MODELS.build(_load(light_rel).model.bbox_head)
+    full_head = MODELS.build(_load(full_rel).model.bbox_head)
+    for task, full_task in zip(head.task_heads, full_head.task_heads):
+        for name, channels in (('reg', 2), ('height', 1), ('dim', 3),
+                               ('rot', 2), ('vel', 2)):
+            convs = [m for m in getattr(task, name).modules()
+                     if isinstance(m, torch.nn.Conv2d)]
+            assert [(c.in_channels, c.out_channels, c.kernel_size)
+                    for c in convs] == [(32, channels, (3, 3))], name
+            assert len([m for m in getattr(full_task, name).modules()
+                        if isinstance(m, torch.nn.Conv2d)]) == 2
+        assert _num_params(task.heatmap) == _num_params(full_task.heatmap)
+    assert _num_params(head) < 0.35 * _num_params(full_head)
 
 
 @pytest.mark.parametrize('rel', [
