@@ -18,7 +18,7 @@ import json
 import os.path as osp
 import time
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
@@ -52,6 +52,7 @@ DEFAULT_WORLD = dict(num_scenes=10, samples_per_scene=20, image_size=(128, 352),
                      seed=0)
 NUM_PICTURES = 2           # val samples drawn into the work dir
 PICTURE_SCORE_THR = 0.3    # predictions drawn above this score
+PICTURE_MATCH_DIST = 2.0   # m: a drawn object "found" (nuScenes' 2 m)
 # The protocol in miniature (run_demo): sized so that a first run (both worlds
 # rendered, the warm start trained) fits 20 minutes and a second run (worlds
 # and warm start cached) 8 minutes on a 2-core AVX2 CPU in float32.  Set by
@@ -160,10 +161,18 @@ def set_data_root(cfg: Any, old_root: str, new_root: str) -> None:
     walk(cfg._cfg_dict if hasattr(cfg, '_cfg_dict') else cfg)
 
 
-def _draw_pictures(runner, out_dir: Path, num: int) -> List[Path]:
-    """BEV, cameras with projected predictions, predicted vs LiDAR depth."""
+def _draw_pictures(runner, out_dir: Path, num: int
+                   ) -> Tuple[List[Path], List[Dict[str, Any]]]:
+    """BEV, cameras with projected predictions, predicted vs LiDAR depth;
+    and per drawn sample how many of its ground-truth objects have a drawn
+    prediction (:func:`~iabev_plugin.evaluation.centre_matching.
+    match_by_centre_distance`: same class, centre within
+    ``PICTURE_MATCH_DIST``)."""
     import torch
     from mmengine.dataset import pseudo_collate
+
+    from iabev_plugin.evaluation.centre_matching import \
+        match_by_centre_distance
 
     from iabev_plugin.visualization import (draw_bev, draw_depth_comparison,
                                             draw_multiview, save_image)
@@ -172,7 +181,7 @@ def _draw_pictures(runner, out_dir: Path, num: int) -> List[Path]:
     model = runner.model
     model.eval()
     dataset = runner.test_dataloader.dataset
-    written = []
+    written, matches = [], []
     bev = runner.cfg.model.view_transformer.bev
     bev_range = (bev['x'][0], bev['y'][0], bev['x'][1], bev['y'][1])
     for i in np.linspace(0, len(dataset) - 1, num).astype(int):
@@ -184,6 +193,12 @@ def _draw_pictures(runner, out_dir: Path, num: int) -> List[Path]:
         gt = sample.gt_instances_3d
         # Test-time bda is the identity, so GT (augmented frame) and
         # predictions (un-augmented frame) share one frame.
+        matches.append(dict(sample=int(i), score_thr=PICTURE_SCORE_THR,
+                            max_dist=PICTURE_MATCH_DIST,
+                            **match_by_centre_distance(
+                                gt.bboxes_3d, gt.labels_3d,
+                                pred.bboxes_3d[keep], pred.labels_3d[keep],
+                                pred.scores_3d[keep], PICTURE_MATCH_DIST)))
         imgs = item['inputs']['imgs'][0]
         geometry = {k: sample.geometry[k] for k in sample.geometry.keys()}
         views = draw_multiview(
@@ -207,7 +222,7 @@ def _draw_pictures(runner, out_dir: Path, num: int) -> List[Path]:
         path = out_dir / f'val{i:03d}_depth.png'
         save_image(path, depth_img)
         written.append(path)
-    return written
+    return written, matches
 
 
 def print_summary(title: str, metrics: Dict[str, float],
@@ -264,8 +279,8 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         grad_diagnostics_first_iter=iters is None)
     log_file = getattr(runner.logger, 'log_file', None)
     t0 = time.time()
-    pictures = _draw_pictures(runner, Path(work_dir), num_pictures) \
-        if num_pictures else []
+    pictures, matches = _draw_pictures(runner, Path(work_dir), num_pictures) \
+        if num_pictures else ([], [])
     summary = dict(
         config=config, data_root=data_root, work_dir=work_dir,
         model=_unscoped(runner.cfg.model.type), max_iters=result['iters'],
@@ -276,7 +291,8 @@ def train_and_evaluate(config: str, work_dir: str, data_root: str,
         seconds=dict(train=result['train_seconds'],
                      test=result['test_seconds'], pictures=time.time() - t0),
         metrics=result['metrics'],
-        pictures=[str(p) for p in pictures], log_file=log_file)
+        pictures=[str(p) for p in pictures], picture_matches=matches,
+        log_file=log_file)
     with atomic_write(osp.join(work_dir, 'demo_summary.json')) as f:
         json.dump(summary, f, indent=2)
     return summary
@@ -494,6 +510,11 @@ def run_demo(work_dir: str = 'work_dirs/demo',
         print(f"\n  {run['model']}: {run['config']}")
         if run.get('pictures'):
             print(f"    pictures: {', '.join(run['pictures'])}")
+        for m in run.get('picture_matches', []):
+            print(f"    val{m['sample']:03d}: {m['matched']} of {m['gt']} "
+                  f"objects have a prediction (score >= {m['score_thr']}, "
+                  f"same class, centre within {m['max_dist']:g} m); "
+                  f"{m['unmatched_predictions']} predictions match none")
         if run.get('log_file'):
             print(f"    log:      {run['log_file']}")
     seconds = dict(data=t_data - t_start, total=total)

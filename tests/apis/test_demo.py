@@ -184,6 +184,14 @@ def test_the_protocol_end_to_end_on_tiny_worlds(tmp_path, monkeypatch):
         assert run['metrics']['depth/AbsRel'] > 0
         assert len(run['pictures']) == 2 * demo.NUM_PICTURES
         assert all(Path(p).is_file() for p in run['pictures'])
+        # per drawn sample: its GT count and how many have a drawn prediction
+        matches = run['picture_matches']
+        assert len(matches) == demo.NUM_PICTURES
+        for m in matches:
+            assert m['gt'] >= 1 and 0 <= m['matched'] <= m['gt']
+            assert m['unmatched_predictions'] >= 0
+            assert (m['score_thr'], m['max_dist']) == (
+                demo.PICTURE_SCORE_THR, demo.PICTURE_MATCH_DIST)
     # the IA-BEV arm's SPM decoders saw gradients from its instance losses
     per_loss = iabev['grad_diagnostics']['mean_grad_norm']
     assert any(v > 0 for row in per_loss.values()
