@@ -420,11 +420,12 @@ def run_demo(work_dir: str = 'work_dirs/demo',
     warm start (``warm_start_config``; None, the default:
     ``baseline_config``; ``warm_start_iters`` iterations) is trained once
     and cached under the world it trains on: with ``warm_start_world``
-    'demo' (default) the demo world's train split; with 'pretrain' a
-    *pre-training* world (the demo world's parameters with seed
-    ``pretrain_seed``, at ``pretrain_data_root``, default
-    ``<data_root>_pretrain``: the fidelity protocol in miniature, ``iabev
-    ablate`` at one seed and two arms); then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
+    'pretrain' (default) a *pre-training* world (the demo world's
+    parameters with seed ``pretrain_seed``, at ``pretrain_data_root``,
+    default ``<data_root>_pretrain``: the fidelity protocol in miniature,
+    ``iabev ablate`` at one seed and two arms); with 'demo' the demo world's
+    train split.  The default configs are :data:`DEMO_CONFIGS` ``[HEAD]``
+    (the light-head pair); then BEVDepth (``baseline_config``) and IA-BEV (``config``) each
     fine-tune ``iters`` iterations from it on the demo world with the same
     batch and schedule (:func:`iabev_plugin.apis.training.fine_tune_schedule`),
     are evaluated once on its val split and printed side by side; both are
